@@ -1,0 +1,29 @@
+"""Key expressions: everything lives under grind/<cell>/."""
+from __future__ import annotations
+
+import re
+
+PREFIX = "grind"
+_CELL_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+
+
+def check_cell(cell: str) -> str:
+    if not _CELL_RE.match(cell):
+        raise ValueError(f"cell name {cell!r}: use 1-64 letters, digits, '-' or '_'")
+    return cell
+
+
+def key(cell: str, rel: str) -> str:
+    """Absolute key for a relative one: key('cell0', 'hw/leader/state')."""
+    return f"{PREFIX}/{cell}/{rel}"
+
+
+def relative(cell: str, absolute: str) -> str:
+    head = f"{PREFIX}/{cell}/"
+    if not absolute.startswith(head):
+        raise ValueError(f"{absolute!r} is not under {head}")
+    return absolute[len(head):]
+
+
+def alive(cell: str, service: str) -> str:
+    return key(cell, f"alive/{service}")

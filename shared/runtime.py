@@ -1,0 +1,396 @@
+"""Service runtime: what every DecompGrind process shares.
+
+A service is a module ``decompgrind.services.<name>.service`` with a function
+``run(node: Node) -> None`` that declares its keys through the node and loops
+until ``node.stopping`` is set. The node owns everything around the logic:
+
+- settings (TOML + environment + command line), answered on ``<service>/config``;
+- a Zenoh session built from ``deploy/zenoh/*.json5``;
+- the liveliness token ``alive/<service>``;
+- decoding and validation of every received sample and query (a rejected one
+  is counted per key, logged at a bounded rate, and never reaches the logic);
+- ``<service>/status``: counters plus whatever the service reports;
+- SIGTERM/SIGINT -> graceful shutdown (undeclare, flush, close);
+- ``READY=1`` / ``WATCHDOG=1`` / ``STOPPING=1`` to ``$NOTIFY_SOCKET`` under systemd;
+- log lines that carry the service and the cell.
+
+Keys are checked against the declared graph (shared/graph.toml): declaring
+an undeclared key raises ``UndeclaredKey``.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import socket
+import sys
+import threading
+import time
+from collections import defaultdict
+from typing import Any, Callable
+
+import zenoh
+
+from . import codec, graph, keys, messages, settings as settings_mod
+from .codec import BadMessage
+
+log = logging.getLogger("decompgrind")
+
+QOS = {
+    # 1 kHz control loop traffic: never queued behind bulk data, never dropped.
+    "control": dict(priority=zenoh.Priority.REAL_TIME, express=True, congestion_control=zenoh.CongestionControl.BLOCK),
+    "event": dict(priority=zenoh.Priority.INTERACTIVE_HIGH, express=False, congestion_control=zenoh.CongestionControl.BLOCK),
+    "data": dict(priority=zenoh.Priority.DATA, express=False, congestion_control=zenoh.CongestionControl.BLOCK),
+    "bulk": dict(priority=zenoh.Priority.DATA_LOW, express=False, congestion_control=zenoh.CongestionControl.BLOCK),
+}
+
+
+class UndeclaredKey(RuntimeError):
+    pass
+
+
+class QueryFailed(RuntimeError):
+    """A query got no valid reply: timeout, error reply, or bad payload."""
+
+
+class ReplyError(Exception):
+    """Raise from a query handler to answer with a clear error."""
+
+
+# --- logging ---------------------------------------------------------------
+
+class _Formatter(logging.Formatter):
+    def __init__(self, service: str, cell: str, as_json: bool):
+        super().__init__()
+        self.service, self.cell, self.as_json = service, cell, as_json
+
+    def format(self, record: logging.LogRecord) -> str:
+        ts = time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(record.created)) + f".{int(record.msecs):03d}Z"
+        msg = record.getMessage()
+        if record.exc_info:
+            msg += "\n" + self.formatException(record.exc_info)
+        if self.as_json:
+            return json.dumps({"ts": ts, "level": record.levelname.lower(), "service": self.service,
+                               "cell": self.cell, "msg": msg})
+        return f"{ts} {record.levelname.lower():7s} service={self.service} cell={self.cell} {msg}"
+
+
+def setup_logging(service: str, cell: str, level: str = "info", as_json: bool = False) -> None:
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(_Formatter(service, cell, as_json))
+    root = logging.getLogger()
+    root.handlers[:] = [handler]
+    root.setLevel(level.upper())
+
+
+class RateLimitedLog:
+    """At most one line per key per ``period`` seconds; counts what it hid."""
+
+    def __init__(self, period: float = 1.0):
+        self.period = period
+        self._last: dict[str, float] = {}
+        self._hidden: dict[str, int] = defaultdict(int)
+
+    def warn(self, key: str, text: str) -> None:
+        now = time.monotonic()
+        if now - self._last.get(key, -1e9) >= self.period:
+            hidden = self._hidden.pop(key, 0)
+            log.warning("%s%s", text, f" (+{hidden} similar)" if hidden else "")
+            self._last[key] = now
+        else:
+            self._hidden[key] += 1
+
+
+# --- systemd -----------------------------------------------------------------
+
+def sd_notify(state: str) -> bool:
+    """Send a state line to systemd's notify socket; False when not under systemd."""
+    addr = os.environ.get("NOTIFY_SOCKET")
+    if not addr:
+        return False
+    if addr.startswith("@"):
+        addr = "\0" + addr[1:]
+    try:
+        with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as sock:
+            sock.connect(addr)
+            sock.sendall(state.encode())
+        return True
+    except OSError:
+        return False
+
+
+# --- the node ----------------------------------------------------------------
+
+class Publisher:
+    __slots__ = ("key", "_pub", "count")
+
+    def __init__(self, key: str, pub: zenoh.Publisher):
+        self.key, self._pub, self.count = key, pub, 0
+
+    def put(self, msg: dict) -> None:
+        self._pub.put(codec.encode(msg))
+        self.count += 1
+
+    def put_bytes(self, payload: bytes) -> None:
+        self._pub.put(payload)
+        self.count += 1
+
+
+def zenoh_config(cfg: dict) -> zenoh.Config:
+    zc = cfg["zenoh"]
+    path = settings_mod.resolve_path(zc["config"]) if zc["config"] else None
+    if path is not None and not path.exists():
+        raise settings_mod.SettingsError(f"zenoh.config: {path} does not exist")
+    conf = zenoh.Config.from_file(str(path)) if path else zenoh.Config()
+    if zc["mode"]:
+        conf.insert_json5("mode", json.dumps(zc["mode"]))
+    if zc["connect"]:
+        conf.insert_json5("connect/endpoints", json.dumps(zc["connect"]))
+    if zc["listen"]:
+        conf.insert_json5("listen/endpoints", json.dumps(zc["listen"]))
+    return conf
+
+
+class Node:
+    def __init__(self, service: str, cfg: dict[str, Any]):
+        self.service = service
+        self.settings = cfg
+        self.cell = cfg["cell"]
+        self.clock = cfg["clock"]
+        self.graph = graph.load()
+        if service not in self.graph.services:
+            raise ValueError(f"unknown service {service!r}; the graph declares {', '.join(self.graph.services)}")
+        self.stopping = threading.Event()
+        self.received: dict[str, int] = defaultdict(int)
+        self.rejected: dict[str, int] = defaultdict(int)
+        self.last_rejection: dict[str, str] = {}
+        self.status_extra: Callable[[], dict] = lambda: {}
+        self._ratelog = RateLimitedLog()
+        self._declared: list[Any] = []
+        self._lock = threading.Lock()
+        self.session: zenoh.Session | None = None
+        self._token = None
+        self.started_at = time.time()
+
+    # settings of this service's own section
+    @property
+    def cfg(self) -> dict[str, Any]:
+        return self.settings.get(self.service, {})
+
+    def key(self, rel: str) -> str:
+        return keys.key(self.cell, rel)
+
+    def _check(self, role: str, rel: str) -> None:
+        if not self.graph.allowed(self.service, role, rel):
+            raise UndeclaredKey(f"{self.service} {role} {rel!r}, which shared/graph.toml does not declare for it")
+
+    # -- lifecycle
+    def open(self) -> "Node":
+        zenoh.init_log_from_env_or("error")
+        self.session = zenoh.open(zenoh_config(self.settings))
+        self.serve(f"{self.service}/config", lambda _req: self.settings, schema="Any")
+        self.serve(f"{self.service}/status", lambda _req: self.status(), schema="Any")
+        return self
+
+    def announce(self) -> None:
+        """Declare the liveliness token and tell systemd we are ready. Call
+        once the service is able to do its job."""
+        self._token = self.session.liveliness().declare_token(keys.alive(self.cell, self.service))
+        sd_notify("READY=1")
+        log.info("ready (clock=%s)", self.clock)
+        usec = os.environ.get("WATCHDOG_USEC")
+        if usec and self.settings["systemd"]["watchdog"]:
+            period = int(usec) / 1e6 / 3
+            threading.Thread(target=self._watchdog, args=(period,), daemon=True, name="sd-watchdog").start()
+
+    def _watchdog(self, period: float) -> None:
+        while not self.stopping.wait(period):
+            sd_notify("WATCHDOG=1")
+
+    def close(self) -> None:
+        sd_notify("STOPPING=1")
+        self.stopping.set()
+        for item in reversed(self._declared):
+            try:
+                item.undeclare()
+            except Exception:
+                pass
+        self._declared.clear()
+        if self._token is not None:
+            try:
+                self._token.undeclare()
+            except Exception:
+                pass
+            self._token = None
+        if self.session is not None:
+            try:
+                self.session.close()
+            except Exception:
+                pass
+            self.session = None
+
+    def status(self) -> dict:
+        out = {"service": self.service, "cell": self.cell, "clock": self.clock, "pid": os.getpid(),
+               "uptime_s": time.time() - self.started_at,
+               "received": dict(self.received), "rejected": dict(self.rejected),
+               "last_rejection": dict(self.last_rejection)}
+        try:
+            out.update(self.status_extra())
+        except Exception as exc:  # a status hook must never take the service down
+            out["status_error"] = repr(exc)
+        return out
+
+    def reject(self, rel: str, reason: str) -> None:
+        with self._lock:
+            self.rejected[rel] += 1
+            self.last_rejection[rel] = reason
+        self._ratelog.warn(rel, f"rejected message on {rel}: {reason}")
+
+    # -- declarations
+    def publisher(self, rel: str, qos: str | None = None) -> Publisher:
+        self._check("publishes", rel)
+        spec = self.graph.spec_for(rel)
+        pub = self.session.declare_publisher(self.key(rel), **QOS[qos or (spec.qos if spec else "event")])
+        self._declared.append(pub)
+        return Publisher(self.key(rel), pub)
+
+    def subscribe(self, rel: str, callback: Callable[[dict], None], schema: str | None = None,
+                  raw: bool = False) -> None:
+        """Subscribe; ``callback`` gets validated messages only (or, with
+        raw=True, ``callback(key, payload_bytes)`` for every sample)."""
+        self._check("subscribes", rel)
+        spec = self.graph.spec_for(rel)
+        schema = schema or (spec.schema if spec else None)
+        if raw:
+            def on_raw(sample: zenoh.Sample) -> None:
+                try:
+                    callback(str(sample.key_expr), sample.payload.to_bytes())
+                except Exception:
+                    log.exception("subscriber callback for %s failed", rel)
+            self._declared.append(self.session.declare_subscriber(self.key(rel), on_raw))
+            return
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            try:
+                msg = codec.decode(sample.payload.to_bytes())
+                if schema:
+                    msg = messages.validate(schema, msg)
+            except BadMessage as exc:
+                self.reject(rel, str(exc))
+                return
+            self.received[rel] += 1
+            try:
+                callback(msg)
+            except BadMessage as exc:  # semantic check inside the service
+                self.reject(rel, str(exc))
+            except Exception:
+                log.exception("subscriber callback for %s failed", rel)
+        self._declared.append(self.session.declare_subscriber(self.key(rel), on_sample))
+
+    def serve(self, rel: str, handler: Callable[[dict], dict], schema: str | None = None) -> None:
+        """Queryable: ``handler(request) -> reply``; a BadMessage or ReplyError
+        becomes an error reply ``{"error": text}``; the service keeps serving."""
+        self._check("serves", rel)
+        spec = self.graph.spec_for(rel)
+        req_schema = schema or (spec.schema if spec else "Any")
+        full = self.key(rel)
+
+        def on_query(query: zenoh.Query) -> None:
+            try:
+                payload = query.payload.to_bytes() if query.payload is not None else codec.encode({})
+                req = codec.decode(payload)
+                req = messages.validate(req_schema, req)
+            except BadMessage as exc:
+                self.reject(rel, str(exc))
+                query.reply_err(codec.encode({"error": f"bad request: {exc}"}))
+                return
+            self.received[rel] += 1
+            try:
+                reply = handler(req)
+                query.reply(full, codec.encode(reply))
+            except (BadMessage, ReplyError) as exc:
+                self.reject(rel, str(exc))
+                query.reply_err(codec.encode({"error": str(exc)}))
+            except Exception as exc:
+                log.exception("query handler for %s failed", rel)
+                query.reply_err(codec.encode({"error": f"internal error: {exc!r}"}))
+        self._declared.append(self.session.declare_queryable(full, on_query))
+
+    def query(self, rel: str, request: dict, timeout: float = 10.0) -> dict:
+        """Send one query and return the validated reply, or raise QueryFailed."""
+        self._check("queries", rel)
+        spec = self.graph.spec_for(rel)
+        return query(self.session, self.key(rel), request, timeout, reply_schema=spec.reply if spec else None)
+
+    def watch(self, service: str, on_change: Callable[[bool], None]) -> None:
+        """Liveliness of another service: on_change(True/False), with history."""
+        if service not in self.graph.services[self.service].watches:
+            raise UndeclaredKey(f"{self.service} watches {service!r}, which shared/graph.toml does not declare")
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            on_change(sample.kind == zenoh.SampleKind.PUT)
+        self._declared.append(self.session.liveliness().declare_subscriber(
+            keys.alive(self.cell, service), on_sample, history=True))
+
+    def is_alive(self, service: str, timeout: float = 1.0) -> bool:
+        replies = self.session.liveliness().get(keys.alive(self.cell, service), timeout=timeout)
+        return any(r.ok is not None for r in replies)
+
+    # -- main loop helpers
+    def install_signal_handlers(self) -> None:
+        def handler(signum, _frame):
+            log.info("signal %d: stopping", signum)
+            self.stopping.set()
+        signal.signal(signal.SIGTERM, handler)
+        signal.signal(signal.SIGINT, handler)
+
+    def wait(self) -> None:
+        while not self.stopping.wait(0.2):
+            pass
+
+
+def query(session: zenoh.Session, full_key: str, request: dict, timeout: float, reply_schema: str | None = None) -> dict:
+    """One query on a full key; returns the first valid reply."""
+    errors = []
+    replies = session.get(full_key, payload=codec.encode(request), timeout=timeout)
+    for reply in replies:
+        if reply.ok is not None:
+            try:
+                msg = codec.decode(reply.ok.payload.to_bytes())
+                return messages.validate(reply_schema, msg) if reply_schema else msg
+            except BadMessage as exc:
+                errors.append(f"bad reply: {exc}")
+        else:
+            try:
+                errors.append(codec.decode(reply.err.payload.to_bytes()).get("error", "error"))
+            except BadMessage:
+                errors.append(reply.err.payload.to_bytes().decode("utf-8", "replace"))
+    raise QueryFailed(f"{full_key}: " + ("; ".join(errors) if errors else f"no reply within {timeout} s"))
+
+
+def run_service(service: str, cfg: dict[str, Any]) -> int:
+    """What ``decompgrind run SERVICE`` does: build the node, run the service's
+    logic, close cleanly whatever happens."""
+    import importlib
+    setup_logging(service, cfg["cell"], cfg["log"]["level"], cfg["log"]["json"])
+    module = importlib.import_module(f"decompgrind.services.{service}.service")
+    # Realtime set-up (affinity, SCHED_FIFO) must happen before zenoh.open so
+    # that Zenoh's threads inherit it; services that want it provide prepare().
+    prepare = getattr(module, "prepare", None)
+    if prepare is not None:
+        prepare(cfg)
+    node = Node(service, cfg)
+    node.install_signal_handlers()
+    try:
+        node.open()
+        module.run(node)
+    except settings_mod.SettingsError as exc:
+        log.error("settings: %s", exc)
+        return 2
+    except KeyboardInterrupt:
+        pass
+    finally:
+        node.close()
+        log.info("stopped")
+    return 0

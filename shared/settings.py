@@ -1,0 +1,187 @@
+"""Settings: defaults in code, then a TOML file, then the environment, then
+the command line; each later source wins.
+
+- Common keys (``cell``, ``clock``, ``[zenoh]``, ``[log]``) are defined here.
+- Each service's section is defined by ``DEFAULTS`` in
+  ``services/<name>/settings.py`` (missing module: no section).
+- File: ``--config F`` (TOML). Sections named after other services are
+  allowed and ignored by this one, so one file can configure a whole host.
+- Environment: ``DECOMPGRIND_CELL=cell1``, ``DECOMPGRIND_CONTROLLER__PERIOD_S=0.002``
+  (section and key joined by a double underscore; values parsed as TOML).
+- Command line: ``--set controller.period_s=0.002`` (repeatable).
+
+The type of each default decides what is accepted (an int where a float is
+expected is fine). A bad value or an unknown key raises ``SettingsError``
+naming the source and the field, before anything starts.
+"""
+from __future__ import annotations
+
+import copy
+import importlib
+import os
+import tomllib
+from pathlib import Path
+from typing import Any, Mapping
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+ENV_PREFIX = "DECOMPGRIND_"
+
+COMMON: dict[str, Any] = {
+    "cell": "cell0",
+    "clock": "wall",           # wall | lockstep
+    "seed": 0,
+    "zenoh": {
+        "config": "deploy/zenoh/client.json5",   # relative to the repo root, or absolute
+        "connect": [],          # overrides connect/endpoints when non-empty
+        "listen": [],           # overrides listen/endpoints when non-empty
+        "mode": "",             # overrides mode when non-empty
+    },
+    "log": {"level": "info", "json": False},
+    "systemd": {"watchdog": True},
+}
+
+
+class SettingsError(ValueError):
+    pass
+
+
+def service_defaults(service: str) -> dict[str, Any]:
+    try:
+        mod = importlib.import_module(f"decompgrind.services.{service}.settings")
+    except ModuleNotFoundError as exc:
+        if exc.name and exc.name.endswith(f"{service}.settings"):
+            return {}
+        raise
+    return copy.deepcopy(getattr(mod, "DEFAULTS", {}))
+
+
+
+
+
+def defaults(service: str) -> dict[str, Any]:
+    base = copy.deepcopy(COMMON)
+    own = service_defaults(service)
+    if own:
+        base[service] = own
+    try:
+        mod = importlib.import_module(f"decompgrind.services.{service}.settings")
+        merge(base, getattr(mod, "COMMON_OVERRIDES", {}), f"services/{service}/settings.py")
+    except ModuleNotFoundError:
+        pass
+    return base
+
+
+def _parse_scalar(text: str) -> Any:
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def _coerce(source: str, field: str, default: Any, value: Any) -> Any:
+    if isinstance(default, bool):
+        if isinstance(value, bool):
+            return value
+    elif isinstance(default, float):
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+    elif isinstance(default, int):
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+    elif isinstance(default, str):
+        if isinstance(value, str):
+            return value
+    elif isinstance(default, list):
+        if isinstance(value, list):
+            return value
+    elif isinstance(default, dict):
+        if isinstance(value, dict):
+            return value
+    elif default is None:
+        return value
+    raise SettingsError(f"{source}: {field}: expected {type(default).__name__}, got {type(value).__name__} ({value!r})")
+
+
+def merge(base: dict, update: Mapping, source: str, prefix: str = "", strict_sections: tuple[str, ...] = ()) -> dict:
+    """Merge ``update`` into ``base`` in place, checking names and types."""
+    for name, value in update.items():
+        field = f"{prefix}{name}"
+        if name not in base:
+            if not prefix and name not in strict_sections:
+                continue  # another service's section: not ours to check
+            raise SettingsError(f"{source}: {field}: unknown setting")
+        default = base[name]
+        if isinstance(default, dict) and default and isinstance(value, Mapping):
+            merge(default, value, source, prefix=f"{field}.")
+        else:
+            base[name] = _coerce(source, field, default, value)
+    return base
+
+
+def _known_sections() -> tuple[str, ...]:
+    from . import graph
+    return tuple(graph.load().services)
+
+
+def load(service: str, config_file: str | os.PathLike | None = None, overrides: list[str] | None = None,
+         env: Mapping[str, str] | None = None) -> dict[str, Any]:
+    """Effective settings for ``service``."""
+    env = os.environ if env is None else env
+    settings = defaults(service)
+    own_sections = tuple(k for k in settings if isinstance(settings[k], dict)) + tuple(k for k in COMMON)
+    known = _known_sections()
+    if config_file:
+        path = Path(config_file)
+        try:
+            with open(path, "rb") as fh:
+                data = tomllib.load(fh)
+        except FileNotFoundError:
+            raise SettingsError(f"{path}: no such settings file") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise SettingsError(f"{path}: not valid TOML: {exc}") from None
+        unknown = [k for k in data if k not in settings and k not in known]
+        if unknown:
+            raise SettingsError(f"{path}: {unknown[0]}: unknown setting or section")
+        merge(settings, data, str(path), strict_sections=own_sections)
+    for name, raw in sorted(env.items()):
+        if not name.startswith(ENV_PREFIX) or name.startswith(ENV_PREFIX + "_"):
+            continue
+        path_parts = name[len(ENV_PREFIX):].lower().split("__")
+        if path_parts[0] not in settings:
+            continue
+        merge(settings, _nest(path_parts, _parse_scalar(raw)), f"environment {name}", strict_sections=own_sections)
+    for item in overrides or []:
+        if "=" not in item:
+            raise SettingsError(f"--set {item}: expected section.key=value")
+        dotted, raw = item.split("=", 1)
+        parts = dotted.strip().split(".")
+        if parts[0] not in settings:
+            if parts[0] in known:
+                continue  # meant for another service started from the same command line
+            raise SettingsError(f"--set {dotted}: unknown setting")
+        merge(settings, _nest(parts, _parse_scalar(raw.strip())), f"--set {dotted}", strict_sections=own_sections)
+    _check_common(settings)
+    return settings
+
+
+def _nest(parts: list[str], value: Any) -> dict:
+    out: Any = value
+    for part in reversed(parts):
+        out = {part: out}
+    return out
+
+
+def _check_common(settings: dict) -> None:
+    from .keys import check_cell
+    try:
+        check_cell(settings["cell"])
+    except ValueError as exc:
+        raise SettingsError(f"cell: {exc}") from None
+    if settings["clock"] not in ("wall", "lockstep"):
+        raise SettingsError(f"clock: {settings['clock']!r} is not one of wall, lockstep")
+
+
+def resolve_path(path: str) -> Path:
+    """A settings path: absolute, or relative to the repository root."""
+    p = Path(path)
+    return p if p.is_absolute() else REPO_ROOT / p
