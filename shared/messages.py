@@ -176,6 +176,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
     # controller -> arm, 1 kHz. u: force-dimension input per axis (N).
     "ArmCommand": {
         "t": T, "seq": SEQ, "u": vec(2, -1e4, 1e4), "pose_target": POSE,
+        "mode": Optional(text(max_len=64)),   # the controller's mode (demonstrator cue)
     },
     # simulated demonstrator's hand force on the leader
     "Operator": {"t": T, "seq": SEQ, "f": vec(2, -1e4, 1e4), "active": Optional(flag)},
@@ -206,6 +207,9 @@ SCHEMAS: dict[str, dict[str, Any]] = {
     # lcfa -> controller, 20 Hz (every `decimation` ticks)
     "Setpoint": {"t": T, "seq": SEQ, "t_state": T, "z_l_hat": ZSTATE, "model_id": text(max_len=256)},
     "Estop": {"t": Optional(num()), "reason": text()},
+    # simulation only: load a workpiece and reset arms, solid and noise
+    "ResetRequest": {"workpiece": text(max_len=4096), "seed": integer(0)},
+    "ResetReply": {"ok": flag, "workpiece": text(), "t": T},
     # simulated 3D sensor: queryable hw/sensor/capture
     "CaptureRequest": {"view": integer(0, 1000)},
     "CaptureReply": {
