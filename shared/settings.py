@@ -45,29 +45,24 @@ class SettingsError(ValueError):
     pass
 
 
-def service_defaults(service: str) -> dict[str, Any]:
+def _settings_module(service: str):
+    """services/<service>/settings.py, or None when the service has none."""
+    name = f"decompgrind.services.{service}.settings"
     try:
-        mod = importlib.import_module(f"decompgrind.services.{service}.settings")
+        return importlib.import_module(name)
     except ModuleNotFoundError as exc:
-        if exc.name and exc.name.endswith(f"{service}.settings"):
-            return {}
+        if exc.name in (name, f"decompgrind.services.{service}"):
+            return None
         raise
-    return copy.deepcopy(getattr(mod, "DEFAULTS", {}))
-
-
-
 
 
 def defaults(service: str) -> dict[str, Any]:
     base = copy.deepcopy(COMMON)
-    own = service_defaults(service)
-    if own:
-        base[service] = own
-    try:
-        mod = importlib.import_module(f"decompgrind.services.{service}.settings")
+    mod = _settings_module(service)
+    if mod is not None:
+        if getattr(mod, "DEFAULTS", None):
+            base[service] = copy.deepcopy(mod.DEFAULTS)
         merge(base, getattr(mod, "COMMON_OVERRIDES", {}), f"services/{service}/settings.py")
-    except ModuleNotFoundError:
-        pass
     return base
 
 
