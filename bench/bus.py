@@ -1,8 +1,9 @@
 """`decompgrind bench bus`: Zenoh round trip with control-sized messages.
 
 Cross-process: this process publishes an ArmState-sized sample on a ping key;
-a separate echo process (its own Zenoh session, connected to a router process
-on loopback) republishes it on a pong key; we time ping -> pong. In the same
+a separate echo process (its own Zenoh session, configured as every service
+is by default: a peer that found the other through a router process on
+loopback) republishes it on a pong key; we time ping -> pong. In the same
 run, the in-process baseline does the same through one session (Zenoh's
 local delivery, no socket), so the ratio shows what the process boundary and
 the router cost. QoS is the control class (REAL_TIME, express, BLOCK).
@@ -18,7 +19,9 @@ import time
 
 import zenoh
 
-from decompgrind.services.launcher.procset import BIN, client_config, free_port
+from decompgrind.services.launcher.procset import BIN, free_port
+from decompgrind.shared import settings
+from decompgrind.shared.runtime import zenoh_config
 from decompgrind.shared import codec
 from decompgrind.shared.realtime import percentiles
 from decompgrind.shared.runtime import QOS
@@ -31,8 +34,13 @@ def control_message(seq: int) -> bytes:
                          "f": [-10.0, 4.0], "pose": [-0.02, 0.0, 0.0, 0.0, 0.1, 0.0]})
 
 
+def service_config(endpoint: str) -> zenoh.Config:
+    """The Zenoh configuration every service gets by default (peer mode)."""
+    return zenoh_config(settings.load("gcsp", overrides=[f'zenoh.connect=["{endpoint}"]'], env={}))
+
+
 def echo(endpoint: str) -> None:
-    with zenoh.open(client_config(endpoint)) as session:
+    with zenoh.open(service_config(endpoint)) as session:
         pub = session.declare_publisher(PONG, **QOS["control"])
         done = threading.Event()
 
@@ -90,7 +98,7 @@ def measure(n: int = 5000, warmup: int = 200) -> dict:
         time.sleep(0.5)
         echo_proc = subprocess.Popen([sys.executable, "-m", "decompgrind.bench.bus", "--echo", endpoint],
                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-        with zenoh.open(client_config(endpoint)) as session:
+        with zenoh.open(service_config(endpoint)) as session:
             deadline = time.monotonic() + 30
             while not any(r.ok for r in session.liveliness().get("grind/bench/alive/echo", timeout=1.0)):
                 if time.monotonic() > deadline:
@@ -109,7 +117,7 @@ def measure(n: int = 5000, warmup: int = 200) -> dict:
                     proc.kill()
     rtt, base = percentiles(cross), percentiles(inproc)
     return {"rtt_us": rtt, "inproc_rtt_us": base, "samples": n, "message_bytes": len(control_message(0)),
-            "ratio_p50": rtt["p50"] / base["p50"], "path": "client -> router -> echo client -> router -> client"}
+            "ratio_p50": rtt["p50"] / base["p50"], "path": "peer -> peer over loopback (the services' default deploy/zenoh/peer.json5)"}
 
 
 def main(argv: list[str]) -> int:

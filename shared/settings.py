@@ -31,7 +31,7 @@ COMMON: dict[str, Any] = {
     "clock": "wall",           # wall | lockstep
     "seed": 0,
     "zenoh": {
-        "config": "deploy/zenoh/client.json5",   # relative to the repo root, or absolute
+        "config": "deploy/zenoh/peer.json5",   # relative to the repo root, or absolute
         "connect": [],          # overrides connect/endpoints when non-empty
         "listen": [],           # overrides listen/endpoints when non-empty
         "mode": "",             # overrides mode when non-empty
