@@ -1,0 +1,1 @@
+"""The DecompGrind loop: observe -> plan -> approach -> grind segment -> ..."""
