@@ -239,6 +239,11 @@ SCHEMAS: dict[str, dict[str, Any]] = {
     },
     "Episode": {"id": text(), "state": text(("start", "end")), "workpiece": text(), "method": text(),
                 "seed": integer(0), "t": T},
+    # queryable seq/run: one whole episode; options are EpisodeConfig fields (services/sequencer)
+    "RunRequest": {"workpiece": text(max_len=4096), "method": text(max_len=64), "seed": integer(0),
+                   "model": Optional(text(max_len=4096)), "protocol": Optional(text(("loop", "single"))),
+                   "options": Optional(mapping())},
+    "RunReply": {"result": mapping()},
     # generic: <service>/config and <service>/status replies are free maps
     "Any": {},
 }
