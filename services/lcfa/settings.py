@@ -1,0 +1,24 @@
+"""LCFA settings (section ``[lcfa]``)."""
+DEFAULTS = {
+    # checkpoint the service serves; "" or a missing file: the service stays
+    # up, says so in lcfa/status and publishes nothing
+    "model": "models/lcfa.pt",
+    "device": "auto",          # auto (cuda when available) | cpu | cuda | cuda:N
+    "threads": 1,              # CPU threads for inference (the paper's figure is per step on one core)
+    "cpus": [],                # pin the service to these CPUs (empty: leave affinity alone)
+    "decimation": 50,          # control ticks per policy step: 1 kHz / 50 = 20 Hz
+    "window": 20,              # n: policy steps of truncated back-propagation through time
+    "hidden": 512,             # LSTM units per layer (paper: 512)
+    "layers": 4,               # LSTM layers (paper: 4)
+    "clip_margin": 0.1,        # setpoints are clipped to the training range widened by this fraction each side
+    "train": {
+        "epochs": 300,
+        "lr": 1e-3,
+        "batch": 16,           # sequences per batch
+        "patience": 30,        # epochs without a better validation loss before stopping
+        "val_fraction": 0.2,   # share of episodes held out (at least one when there are two or more)
+        "phases": 10,          # decimation phases used as extra training sequences (1 = only seq % 50 == 0)
+        "grad_clip": 1.0,
+        "seed": 0,
+    },
+}
