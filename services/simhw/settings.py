@@ -1,0 +1,80 @@
+"""simhw settings. Units: SI for the arms (kg, N, m, s), millimetres for
+geometry. The material constants are a first calibration against the paper's
+Demo-Speed rows (docs/simhw.md, "Calibration"); the experiments refine them."""
+
+DEFAULTS = {
+    "workpiece": "WP-S1",          # shipped name or path to a TOML file
+    "stale_command_s": 0.05,       # wall clock: an older command brakes the arm (protective stop)
+    "lockstep_republish_s": 1.0,   # lockstep: re-send the waiting tick's states this often (late joiners); 0 = never
+    "realtime": {"fifo_priority": 0, "cpus": [], "lock_memory": False},
+    "arms": {
+        "leader_mass_kg": 1.5,     # per controlled axis (UR3e at the tool, roughly)
+        "follower_mass_kg": 2.5,   # UR5e with the workpiece holder
+        "damping_ns_m": 5.0,       # joint friction as viscous damping at the tool
+        "brake_m_s2": 2.0,         # protective-stop deceleration
+        "rotation_rad_s": 1.0,     # tool orientation rate limit toward pose_target
+        "y_speed_m_s": 0.1,        # the uncontrolled Y axis follows pose_target at this rate
+        "safe_clearance_mm": 20.0, # reset pose: the bounding sphere this far from the belt
+    },
+    "noise": {                     # sensor noise (standard deviations) on the published state
+        "x_m": 1.0e-5,
+        "dx_m_s": 1.0e-4,
+        "f_n": 0.05,
+    },
+    "belt": {
+        "speed_m_s": 10.0,         # S_g
+        "stiffness_n_m": 20000.0,  # k_e: F_N = k_e d + c_e dd/dt (d: penetration; never pulls)
+        "damping_ns_m": 300.0,     # c_e: the contact wheel's rubber and the cut itself damp the contact
+        "noise_rel": 0.05,         # grit variation: F_T *= (1 + this * coloured noise)
+        "noise_rel_hz": 20.0,      # bandwidth of that variation
+        "noise_n": 0.1,            # vibration added to F_T while in contact
+    },
+    "material": {
+        # F_N = k_r * Vdot / S_g with Vdot in mm^3/s; k_r = k_r * (1 + k_r_density_gain * (rho - density_ref))
+        "k_r": 0.268,
+        "k_r_density_gain": 0.40,
+        # F_T = lambda * F_N; lambda = lambda0 * (1 + lambda_area_gain * (1 - exp(-(A / lambda_area_mm2)^2)))
+        #                                     * (1 + lambda_density_gain * (rho - density_ref))
+        "lambda0": 0.3424,
+        "lambda_area_gain": 1.0,
+        "lambda_area_mm2": 100.0,
+        "lambda_density_gain": 0.24,
+        "density_ref": 0.30,
+    },
+    "solid": {
+        "voxel_mm": 0.25,          # voxel edge
+        "bin_mm": 0.05,            # area-profile bin along the plane normal
+    },
+    "sensor": {
+        "station_m": [-0.20, 0.0, 0.0],    # follower position (origin of P) during the viewpoint tour
+        "direction": [-1.0, 0.0, 0.0],     # from the station toward the sensor (world)
+        "distance_m": 0.25,
+        "resolution": [320, 320],          # pixels (rays) per view
+        "fov_deg": 20.0,                   # full field of view, both axes
+        "noise_mm": 0.05,                  # depth noise along the ray
+        "dropout": 0.03,                   # random missing pixels
+        "grazing_deg": 75.0,               # no return beyond this incidence angle
+        "tilt_deg": 55.0,                  # default tour: side views this far from the free end's axis
+        "views": 6,                        # default tour length
+        "tour_s": 50.5,                    # the paper's observation time for the default tour
+        "move_s": 5.0,                     # of which robot motion per view (charged by the controller)
+        "wall_sleep": True,                # wall clock: sleep dwell_s before replying
+    },
+    "demonstrator": {
+        "target_ft_n": 4.0,        # tangential force the person keeps
+        "delay_s": 0.15,           # reaction delay on the felt force
+        "kp": 0.5,                 # voluntary force per N of tangential-force error
+        "ki": 3.0,                 # ... per N s
+        "max_force_n": 30.0,
+        "contact_ft_n": 0.5,       # felt tangential force that counts as contact ...
+        "contact_lost_s": 0.3,     # ... and how long none must be felt before the person eases off
+        "approach_mm_s": 5.0,      # free-space approach speed
+        "approach_gain_ns_m": 40.0,
+        "hand_damping_ns_m": 20.0, # hand impedance along X (instant, mechanical)
+        "hold_stiffness_n_m": 800.0,   # hand impedance holding Z
+        "hold_damping_ns_m": 40.0,
+        "tremor_n": 0.05,          # hand force noise (std), plus ...
+        "tremor_rel": 0.03,        # ... this fraction of the push (motor noise grows with effort)
+        "tremor_hz": 2.0,          # bandwidth of the tremor
+    },
+}

@@ -1,0 +1,221 @@
+"""The workpiece as a voxel occupancy grid, cut by the belt plane.
+
+Every occupied voxel is a cube of edge h (``voxel_mm``) with the workpiece's
+density. For one tool orientation the belt plane has a fixed normal n in P,
+and all the physics needs is the cross-section area A(s) of the material at
+n.p = s. ``set_normal`` precomputes A(s) once per orientation as a histogram
+of the voxel centres' n.p (each voxel's volume spread over its extent along
+n, h (|nx| + |ny| + |nz|), so A is smooth at any orientation); then one 1 kHz
+step is O(1): ``remove(dV, floor)`` walks the profile down from the current
+leading face ``s``, and voxels are cleared a whole bin at a time as the face
+passes them (the voxels are sorted by bin once, so a bin is one slice).
+``flush`` clears the partial bin exactly, so after it the solid is the
+initial voxels minus every voxel whose centre lies beyond a plane the face
+reached: exactly the planar cut that the contact plane swept.
+
+Besides the voxels the solid keeps that cut history, ``cuts`` = [(n, s)]:
+the current shape is the initial solid intersected with n.p <= s for each,
+which is what the sensor renders (sensor.py).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from decompgrind.shared.workpiece import Workpiece
+
+
+class VoxelSolid:
+    def __init__(self, workpiece: Workpiece, voxel_mm: float = 0.25, bin_mm: float = 0.05):
+        if voxel_mm <= 0 or bin_mm <= 0:
+            raise ValueError(f"solid: voxel_mm ({voxel_mm}) and bin_mm ({bin_mm}) must be positive")
+        self.workpiece = workpiece
+        self.h = float(voxel_mm)
+        self.bin = float(bin_mm)
+        self.voxel_volume = self.h ** 3
+        lo, hi = workpiece.bounds()
+        self.origin = np.asarray(lo, dtype=float)
+        self.shape = tuple(int(math.ceil((hi[i] - lo[i]) / self.h - 1e-9)) for i in range(3))
+        axes = [self.origin[i] + (np.arange(self.shape[i]) + 0.5) * self.h for i in range(3)]
+        grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+        inside = workpiece.inside_initial(grid)
+        # Only occupied voxels are kept: their grid index and centre.
+        self.index = np.flatnonzero(inside)
+        self.centres = grid[inside].astype(np.float32)
+        self.alive = np.ones(len(self.index), dtype=bool)
+        if not len(self.index):
+            raise ValueError(f"{workpiece.path}: no voxel of {voxel_mm} mm lies inside the initial solid")
+        self.initial_volume = len(self.index) * self.voxel_volume
+        self.cuts: list[tuple[tuple[float, float, float], float]] = []
+        self.reach_mm = self._reach()
+        self.normal: tuple[float, float, float] | None = None
+        self._clear_profile()
+
+    # -- queries ---------------------------------------------------------------
+    def occupancy(self) -> np.ndarray:
+        """The full occupancy grid (bool, shape ``self.shape``)."""
+        grid = np.zeros(int(np.prod(self.shape)), dtype=bool)
+        grid[self.index[self.alive]] = True
+        return grid.reshape(self.shape)
+
+    def volume(self) -> float:
+        """Current volume (mm^3) counted in voxels (after ``flush``: exact)."""
+        return float(np.count_nonzero(self.alive)) * self.voxel_volume
+
+    def removed_volume(self) -> float:
+        return self.initial_volume - self.volume()
+
+    def area(self, s: float | None = None) -> float:
+        """Cross-section area (mm^2) at n.p = s (default: the leading face)."""
+        if self.normal is None:
+            raise RuntimeError("solid: no plane normal set")
+        s = self.s if s is None else s
+        if not math.isfinite(s):
+            return 0.0
+        j = int((s - self.s_bot) // self.bin)
+        if j < 0 or j >= len(self.areas):
+            return 0.0
+        return self.areas[j]
+
+    def alive_centres(self) -> np.ndarray:
+        return self.centres[self.alive]
+
+    # -- the plane -------------------------------------------------------------
+    def set_normal(self, n) -> None:
+        """Precompute A(s) for belt normal n (unit, in P); the leading face
+        becomes the top of the current material along n."""
+        self.flush()
+        n = tuple(float(v) for v in n)
+        norm = math.sqrt(n[0] ** 2 + n[1] ** 2 + n[2] ** 2)
+        n = (n[0] / norm, n[1] / norm, n[2] / norm)
+        ids = np.flatnonzero(self.alive)
+        self.normal = n
+        if not len(ids):
+            self._clear_profile(keep_normal=True)
+            return
+        c = self.centres[ids]
+        # explicit products instead of a BLAS call: bit-identical everywhere
+        proj = c[:, 0].astype(np.float64) * n[0] + c[:, 1].astype(np.float64) * n[1] + c[:, 2].astype(np.float64) * n[2]
+        extent = self.h * (abs(n[0]) + abs(n[1]) + abs(n[2]))
+        # spread each voxel's volume over [c - extent/2, c + extent/2]: a box
+        # kernel over bins with fractional end taps (sums to 1: mass is kept)
+        width = extent / self.bin
+        taps = int(math.ceil(width / 2 + 0.5))
+        # a voxel is spread as if at its bin's centre: align the lattice so that
+        # for axis-aligned normals the voxel layers sit exactly on bin centres
+        s_bot = float(proj.min()) - (taps + 2.5) * self.bin
+        nbins = int((float(proj.max()) - s_bot) // self.bin) + taps + 3
+        bins = np.floor((proj - s_bot) / self.bin).astype(np.int64)
+        counts = np.bincount(bins, minlength=nbins).astype(np.float64)
+        offsets = np.arange(-taps, taps + 1, dtype=np.float64)
+        lo = np.clip(offsets - 0.5, -width / 2, width / 2)
+        hi = np.clip(offsets + 0.5, -width / 2, width / 2)
+        kernel = np.clip(hi - lo, 0.0, None) / width
+        areas = np.convolve(counts, kernel)[taps:taps + nbins] * (self.voxel_volume / self.bin)
+        top = int(np.flatnonzero(areas > 0).max())
+        self.areas = areas.tolist()
+        self.s_bot = s_bot
+        self.s = s_bot + (top + 1) * self.bin       # leading face: top of the profile
+        self.s_start = self.s
+        self.swept_volume = 0.0                     # integral of A ds since set_normal
+        # voxels sorted by bin, top first: clearing a bin is one slice
+        order = np.argsort(-bins, kind="stable")
+        self._order = ids[order]
+        per_bin = np.bincount(bins, minlength=nbins)
+        # _above[j] = number of voxels in bins > j (a prefix of _order)
+        self._above = (np.cumsum(per_bin[::-1])[::-1] - per_bin).tolist()
+        self._cleared = 0
+        self._bin_of_s = min(int((self.s - s_bot) // self.bin), nbins - 1)
+        self._proj_sorted = proj[order]
+        self.reach_mm = self._reach()
+
+    def remove(self, volume: float, floor: float) -> float:
+        """Grind ``volume`` mm^3 off the leading face, never below ``floor``
+        (the belt's current position n.p in P). Returns the volume removed."""
+        if volume <= 0.0 or self.normal is None:
+            return 0.0
+        s, areas, bin_mm, s_bot = self.s, self.areas, self.bin, self.s_bot
+        j = int((s - s_bot) // bin_mm)
+        left = volume
+        while left > 0.0 and s > floor and j >= 0:
+            lo = s_bot + j * bin_mm
+            a = areas[j] if j < len(areas) else 0.0
+            stop = lo if lo > floor else floor
+            here = a * (s - stop) if s > stop else 0.0
+            if here > left:
+                s -= left / a
+                left = 0.0
+                break
+            left -= here
+            s = stop
+            if stop == lo:
+                j -= 1
+        removed = volume - left
+        self.s = s
+        self.swept_volume += removed
+        if j < self._bin_of_s:
+            self._clear_to_bin(max(j, 0))
+        return removed
+
+    def flush(self) -> None:
+        """Clear the voxels of the partial bin beyond the face exactly and
+        record the cut."""
+        if self.normal is None or not hasattr(self, "_order"):
+            return
+        j = max(0, min(int((self.s - self.s_bot) // self.bin), len(self.areas) - 1))
+        self._clear_to_bin(j)
+        # within bin j: the voxels whose centre lies beyond the face
+        start, end = self._cleared, self._above[j - 1] if j > 0 else len(self._order)
+        if end > start:
+            beyond = self._proj_sorted[start:end] > self.s
+            self.alive[self._order[start:end][beyond]] = False
+        if self.s < self.s_start - 1e-12:
+            self._record_cut(self.normal, self.s)
+            self.s_start = self.s
+
+    def _clear_to_bin(self, j: int) -> None:
+        """Clear every voxel in bins above j (bins the face has passed)."""
+        upto = self._above[j]
+        if upto > self._cleared:
+            self.alive[self._order[self._cleared:upto]] = False
+            self._cleared = upto
+        self._bin_of_s = j
+
+    def _record_cut(self, n, s: float) -> None:
+        for i, (m, t) in enumerate(self.cuts):
+            if m == n:
+                self.cuts[i] = (n, min(t, s))
+                return
+        self.cuts.append((n, s))
+
+    def current_cuts(self) -> list[tuple[tuple[float, float, float], float]]:
+        """Cut history including the face's present position (no flush)."""
+        cuts = list(self.cuts)
+        if self.normal is not None and hasattr(self, "_order") and self.s < self.s_start - 1e-12:
+            for i, (m, t) in enumerate(cuts):
+                if m == self.normal:
+                    cuts[i] = (m, min(t, self.s))
+                    break
+            else:
+                cuts.append((self.normal, self.s))
+        return cuts
+
+    def _reach(self) -> float:
+        """Upper bound (mm) of |p| over the material: no leading face in any
+        orientation lies beyond it."""
+        c = self.centres[self.alive]
+        if not len(c):
+            return 0.0
+        r2 = (c.astype(np.float64) ** 2).sum(axis=1).max()
+        return float(math.sqrt(r2)) + self.h * math.sqrt(3) / 2
+
+    def _clear_profile(self, keep_normal: bool = False) -> None:
+        if not keep_normal:
+            self.normal = None
+        self.areas = [0.0]
+        self.s_bot = 0.0
+        self.s = self.s_start = -math.inf
+        self.swept_volume = 0.0
+        if hasattr(self, "_order"):
+            del self._order
