@@ -289,6 +289,13 @@ class Episode:
         self._errors: list[float] = []  # for the termination rule
         self._completed: list[bool] = []
 
+    @property
+    def marker_method(self) -> str:
+        """The method the episode markers name. Recordings are read by how
+        the leader was driven: every demonstration (whichever planes it
+        follows) is marked "demonstrate", the name training data is selected by."""
+        return "demonstrate" if self.cfg.method.control == "demonstrate" else self.cfg.method.name
+
     # -- time
     def elapsed(self) -> float:
         return self.ports.clock() - self._t0 + self._charged - self._uncounted
@@ -379,7 +386,7 @@ class Episode:
         self.ports.reset(cfg.workpiece, cfg.seed)
         self._t0 = self.ports.clock()
         self.ports.episode({"id": cfg.episode_id, "state": "start", "workpiece": cfg.workpiece,
-                            "method": cfg.method.name, "seed": cfg.seed, "t": self._t0})
+                            "method": self.marker_method, "seed": cfg.seed, "t": self._t0})
         try:
             if cfg.protocol == "single":
                 self._run_single()
@@ -395,7 +402,7 @@ class Episode:
             res.execution_time_s = res.grinding_time_s
         self._status("done")
         self.ports.episode({"id": cfg.episode_id, "state": "end", "workpiece": cfg.workpiece,
-                            "method": cfg.method.name, "seed": cfg.seed, "t": self.ports.clock()})
+                            "method": self.marker_method, "seed": cfg.seed, "t": self.ports.clock()})
         return res
 
     def _run_single(self) -> None:

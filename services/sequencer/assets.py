@@ -1,0 +1,237 @@
+"""What the methods need besides the cell, made from simulated demonstrations
+and cached under models/:
+
+- a trained LCFA policy per training set (methods.TRAINING_SETS):
+  ``models/lcfa-<set>.pt``, trained by ``decompgrind train`` on the MCAP
+  recordings in ``models/demos/<set>/``;
+- the demonstration speeds of Demo-Speed-1/2: the follower's mean normal
+  speed in contact during the WP-T1 / WP-T2 demonstrations
+  (``models/demo-speeds.json``);
+- the demonstration BCIL replays on each WP-E: the plane sequence and the
+  per-plane durations of a continuous demonstration
+  (``models/demos/wp-e-continuous/<WP>.json``).
+
+Demonstrations are episodes of the sequencer with the (simulated)
+demonstrator on the leader, recorded by the recorder, one file per episode:
+
+- WP-T (the paper's LCFA data): the single protocol with the
+  ``demonstrate`` method: the target plane once, 5 times on each of WP-T1
+  and WP-T2 (about 5-6 s each);
+- continuous whole-workpiece demonstrations (BCIL): ``demonstrate-faces``
+  with the faces in the order a person grinds them
+  (simhw.demonstrator.person_plan: most material first);
+- GCSP-segmented WP-E1 demonstrations (RQ4): ``demonstrate`` in the loop,
+  two planes per episode, until the demonstrated grinding time matches the
+  WP-T set's ("total number of training steps comparable").
+
+Each artefact records what made it (seeds, settings, files) next to it.
+"""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from decompgrind.shared.settings import REPO_ROOT
+
+from .runner import Cell, RunFailed
+
+BIN = Path(sys.executable).with_name("decompgrind")
+WP_T = ("WP-T1", "WP-T2")
+WP_E = ("WP-E1", "WP-E2", "WP-E3")
+CONTACT_N = 0.3          # normal force that counts as contact (the controller's contact_n)
+
+
+class AssetError(RuntimeError):
+    pass
+
+
+# The demonstrations behind each training set: (workpiece, kind) pairs.
+SOURCES: dict[str, list[tuple[str, str]]] = {
+    "wp-t": [(w, "single") for w in WP_T],
+    "wp-e1": [("WP-E1", "continuous")],
+    "wp-e-all": [(w, "continuous") for w in WP_E],
+    "wp-e1-gcsp": [("WP-E1", "gcsp")],
+}
+
+
+def demo_speed_from_states(follower_z: np.ndarray, contact_n: float = CONTACT_N) -> tuple[float, float]:
+    """Mean normal speed (mm/s) of the follower while in contact, and the
+    contact time (s), from 1 kHz follower states z = [x0, x1, dx0, dx1, f0, f1]
+    (f0 = -F_N in contact)."""
+    z = np.asarray(follower_z, dtype=float).reshape(-1, 6)
+    contact = -z[:, 4] > contact_n
+    if not contact.any():
+        return 0.0, 0.0
+    return float(z[contact, 2].mean() * 1000.0), float(contact.sum()) / 1000.0
+
+
+class Assets:
+    def __init__(self, root: Path, *, clock: str = "lockstep", demos_per_workpiece: int = 5,
+                 continuous_demos: int = 2, train_args: list[str] | None = None,
+                 overrides: list[str] | None = None, log: Callable[[str], None] = print,
+                 log_dir: Path | None = None):
+        self.root = Path(root)
+        self.clock = clock
+        self.demos_per_workpiece = demos_per_workpiece
+        self.continuous_demos = continuous_demos
+        self.train_args = list(train_args or [])
+        self.overrides = list(overrides or [])
+        self.log = log
+        self.log_dir = log_dir
+
+    # -- paths
+    def model_path(self, training_set: str) -> Path:
+        return self.root / f"lcfa-{training_set}.pt"
+
+    def demo_dir(self, name: str) -> Path:
+        return self.root / "demos" / name
+
+    # -- collection
+    def _cell(self, out_dir: Path) -> Cell:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        return Cell(clock=self.clock, record=True, log_dir=self.log_dir,
+                    overrides=self.overrides + [f'recorder.dir="{out_dir.resolve()}"',
+                                                f'recorder.prefix="{out_dir.name}"'])
+
+    def _collect(self, name: str, runs: list[tuple[str, str, int, str, dict]]) -> list[dict]:
+        """Run demonstration episodes (workpiece, method, seed, protocol, options)
+        with the recorder writing into demos/<name>/; returns their results."""
+        out_dir = self.demo_dir(name)
+        done_file = out_dir / "episodes.json"
+        if done_file.exists():
+            return json.loads(done_file.read_text())
+        for stale in out_dir.glob("*.mcap"):
+            stale.unlink()
+        results = []
+        started = time.monotonic()
+        with self._cell(out_dir) as cell:
+            for i, (wp, method, seed, protocol, options) in enumerate(runs):
+                self.log(f"[collect {name} {i + 1}/{len(runs)}] {method} on {wp}, seed {seed} ...")
+                try:
+                    res = cell.run(wp, method, seed, protocol, options)
+                except RunFailed as exc:
+                    raise AssetError(f"demonstration {method} on {wp} (seed {seed}) failed: {exc}") from None
+                if not res["ok"]:
+                    raise AssetError(f"demonstration {method} on {wp} (seed {seed}) ended: {res['end']}")
+                results.append({k: res[k] for k in ("id", "workpiece", "method", "seed", "protocol", "end",
+                                                    "grinding_time_s", "execution_time_s", "final_error",
+                                                    "initial_error", "segments")})
+        self.log(f"[collect {name}] {len(runs)} demonstrations in {time.monotonic() - started:.0f} s wall")
+        done_file.write_text(json.dumps(results, indent=1))
+        return results
+
+    def demonstrations(self, workpiece: str, kind: str) -> list[dict]:
+        if kind == "single":
+            runs = [(workpiece, "demonstrate", seed, "single", {}) for seed in range(self.demos_per_workpiece)]
+            return self._collect(f"{workpiece}-single", runs)
+        if kind == "continuous":
+            faces = self.person_faces(workpiece)
+            runs = [(workpiece, "demonstrate-faces", seed, "loop", {"faces": faces})
+                    for seed in range(self.continuous_demos)]
+            return self._collect(f"{workpiece}-continuous", runs)
+        if kind == "gcsp":
+            return self._collect_gcsp(workpiece)
+        raise AssetError(f"unknown demonstration kind {kind!r}")
+
+    def _collect_gcsp(self, workpiece: str) -> list[dict]:
+        """GCSP-segmented demonstrations: two planes per episode, more
+        episodes (seeds) until the demonstrated grinding time reaches the
+        WP-T set's."""
+        budget = sum(r["grinding_time_s"] for w in WP_T for r in self.demonstrations(w, "single"))
+        name = f"{workpiece}-gcsp"
+        out_dir = self.demo_dir(name)
+        done_file = out_dir / "episodes.json"
+        if done_file.exists():
+            return json.loads(done_file.read_text())
+        results, total, seed = [], 0.0, 0
+        # each episode's grinding time is known only after it ran: collect one
+        # at a time into the same folder, stop when the budget is met
+        with self._cell(out_dir) as cell:
+            while total < budget and seed < 20:
+                self.log(f"[collect {name}] demonstrate on {workpiece} (GCSP planes), seed {seed}: "
+                         f"{total:.1f} of {budget:.1f} s demonstrated ...")
+                try:
+                    res = cell.run(workpiece, "demonstrate", seed, "loop", {"max_updates": 1})
+                except RunFailed as exc:
+                    raise AssetError(f"demonstration on {workpiece} (seed {seed}) failed: {exc}") from None
+                if not res["ok"]:
+                    raise AssetError(f"demonstration on {workpiece} (seed {seed}) ended: {res['end']}")
+                results.append({k: res[k] for k in ("id", "workpiece", "method", "seed", "protocol", "end",
+                                                    "grinding_time_s", "execution_time_s", "final_error",
+                                                    "initial_error", "segments")})
+                total += res["grinding_time_s"]
+                seed += 1
+        done_file.write_text(json.dumps(results, indent=1))
+        return results
+
+    @staticmethod
+    def person_faces(workpiece: str) -> list[list[float]]:
+        """The faces in the order a person grinds them (the simulated
+        demonstrator's choice: most material beyond a face first)."""
+        from decompgrind.services.simhw.demonstrator import person_plan
+        from decompgrind.shared import workpiece as workpiece_mod
+        return person_plan(workpiece_mod.load(workpiece))
+
+    # -- training
+    def model(self, training_set: str, retrain: bool = False) -> Path:
+        if training_set not in SOURCES:
+            raise AssetError(f"unknown training set {training_set!r}; known: {', '.join(SOURCES)}")
+        path = self.model_path(training_set)
+        if path.exists() and not retrain:
+            return path
+        dirs = []
+        for workpiece, kind in SOURCES[training_set]:
+            self.demonstrations(workpiece, kind)
+            dirs.append(self.demo_dir(f"{workpiece}-{kind}"))
+        cmd = [str(BIN), "train", "--out", str(path), "--json", "--quiet", *self.train_args]
+        for d in dirs:
+            cmd += ["--recordings", str(d)]
+        self.log(f"[train {training_set}] {' '.join(cmd[1:])}")
+        started = time.monotonic()
+        proc = subprocess.run(cmd, cwd=REPO_ROOT, capture_output=True, text=True)
+        if proc.returncode != 0:
+            raise AssetError(f"training {training_set} failed ({proc.returncode}): {proc.stderr.strip()[-2000:]}")
+        info = json.loads(proc.stdout.strip().splitlines()[-1])
+        info["wall_s"] = time.monotonic() - started
+        path.with_suffix(".json").write_text(json.dumps(info, indent=1))
+        self.log(f"[train {training_set}] {path.name}: val loss {info.get('val_loss', float('nan')):.4g} "
+                 f"({info.get('val_vs_mean', float('nan')):.0f}x below the mean predictor) in {info['wall_s']:.0f} s")
+        return path
+
+    # -- Demo-Speed
+    def demo_speed(self, workpiece: str) -> float:
+        speeds_file = self.root / "demo-speeds.json"
+        table = json.loads(speeds_file.read_text()) if speeds_file.exists() else {}
+        if workpiece not in table:
+            from decompgrind.services.lcfa.dataset import read_recording
+            self.demonstrations(workpiece, "single")
+            per_demo = []
+            for path in sorted(self.demo_dir(f"{workpiece}-single").glob("*.mcap")):
+                for ep in read_recording(path).episodes:
+                    speed, contact_s = demo_speed_from_states(ep.follower_z)
+                    if contact_s > 0:
+                        per_demo.append((speed, contact_s))
+            if not per_demo:
+                raise AssetError(f"no contact in the {workpiece} demonstrations: cannot measure their speed")
+            speeds = np.array([s for s, _ in per_demo])
+            table[workpiece] = {"speed_mm_s": float(speeds.mean()), "std_mm_s": float(speeds.std()),
+                                "demos": len(per_demo), "contact_s": [c for _, c in per_demo]}
+            self.root.mkdir(parents=True, exist_ok=True)
+            speeds_file.write_text(json.dumps(table, indent=1))
+            self.log(f"[demo speed] {workpiece}: {table[workpiece]['speed_mm_s']:.3f} mm/s over {len(per_demo)} demos")
+        return float(table[workpiece]["speed_mm_s"])
+
+    # -- BCIL replay
+    def replay(self, workpiece: str) -> list[list[float]]:
+        """[theta, psi, x, duration_s] per plane of the first continuous
+        demonstration of this workpiece."""
+        demos = self.demonstrations(workpiece, "continuous")
+        first = demos[0]
+        return [[*s["plane"], float(s["figures"]["duration_s"])] for s in first["segments"]
+                if float(s["figures"].get("duration_s", 0.0)) > 0]

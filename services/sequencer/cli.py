@@ -1,0 +1,138 @@
+"""`decompgrind grind` and `decompgrind demo`.
+
+    decompgrind grind --workpiece WP-E1 --method proposed [--model F] [--seed S] [--json]
+    decompgrind demo
+
+Both start the whole simulated process set (router + services as OS
+processes over Zenoh, lockstep unless told otherwise) unless ``--endpoint``
+names a running one, and run episodes through the sequencer's ``seq/run``.
+What a method needs and is not given (a trained policy, the demonstration
+speed, a demonstration to replay) is made from simulated demonstrations and
+cached under models/ (services/sequencer/assets.py).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from decompgrind.shared.settings import REPO_ROOT
+
+from . import methods
+from .assets import AssetError, Assets
+from .report import episode_lines, json_ready
+from .runner import Cell, RunFailed, lcfa_model_override
+
+
+def _common(parser: argparse.ArgumentParser) -> None:
+    from decompgrind.services.cli import add_settings_args
+    add_settings_args(parser)
+    parser.add_argument("--endpoint", help="use the process set whose router listens here instead of starting one")
+    parser.add_argument("--log-dir", help="write each service's log to DIR/NAME.log")
+    parser.add_argument("--models", default=str(REPO_ROOT / "models"), help="where trained policies are cached")
+
+
+def _overrides(args: argparse.Namespace) -> list[str]:
+    from decompgrind.services.cli import settings_overrides
+    # the clock is the Cell's argument, not a per-service override
+    return [o for o in settings_overrides(args) if not o.startswith("clock=")]
+
+
+def resolve_run(assets: Assets, method: methods.Method, workpiece: str, args: argparse.Namespace) -> tuple[Path | None, dict]:
+    """The model and options a method needs, from the command line or the
+    cached assets (made on demand)."""
+    options: dict = {}
+    model = Path(args.model) if getattr(args, "model", None) else None
+    if method.needs_policy and model is None:
+        model = assets.model(method.model)
+    if method.control == "speed":
+        options["speed_mm_s"] = args.speed_mm_s if args.speed_mm_s else assets.demo_speed(method.speed_from)
+    if method.planes == "replay":
+        options["replay"] = assets.replay(workpiece)
+    if getattr(args, "target_error", None) is not None:
+        options["target_error"] = args.target_error
+    return model, options
+
+
+def grind_main(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="decompgrind grind", description="One DecompGrind episode on the process set.")
+    parser.add_argument("--workpiece", required=True, help="shipped name (WP-E1) or a workpiece TOML file")
+    parser.add_argument("--method", required=True, choices=list(methods.METHODS))
+    parser.add_argument("--model", help="LCFA checkpoint for policy methods (default: trained and cached on demand)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--protocol", choices=("loop", "single"), default="loop",
+                        help="loop: the DecompGrind loop; single: the target plane once, no observation (RQ2)")
+    parser.add_argument("--speed-mm-s", type=float, help="Demo-Speed: the normal speed (default: measured from demonstrations)")
+    parser.add_argument("--target-error", type=float, help="stop when the shape error is at or below this (RQ3)")
+    parser.add_argument("--record", action="store_true", help="also run the recorder (MCAP under recordings/)")
+    parser.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    _common(parser)
+    args = parser.parse_args(argv)
+    method = methods.get(args.method)
+    clock = args.clock or "lockstep"
+    assets = Assets(Path(args.models), clock=clock, log=lambda text: print(text, file=sys.stderr))
+    try:
+        model, options = resolve_run(assets, method, args.workpiece, args)
+    except AssetError as exc:
+        print(f"decompgrind grind: {exc}", file=sys.stderr)
+        return 2
+    overrides = _overrides(args) + lcfa_model_override(model)
+    started = time.monotonic()
+    try:
+        with Cell(clock=clock, cell=args.cell or "cell0", overrides=overrides, config_file=args.config,
+                  record=args.record, log_dir=args.log_dir, endpoint=args.endpoint) as cell:
+            result = cell.run(args.workpiece, args.method, args.seed, args.protocol, options,
+                              model=str(model) if model else None)
+    except RunFailed as exc:
+        print(f"decompgrind grind: {exc}", file=sys.stderr)
+        return 1
+    result["wall_s"] = time.monotonic() - started
+    if args.json:
+        print(json.dumps(json_ready(result)))
+    else:
+        print("\n".join(episode_lines(result)))
+    return 0 if result.get("ok") else 1
+
+
+def demo_main(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(
+        prog="decompgrind demo",
+        description="The main job: train LCFA from simulated demonstrations if no model is cached, then grind "
+                    "WP-E1 with GCSP + LCFA over the full process set and record it.")
+    parser.add_argument("--workpiece", default="WP-E1")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--retrain", action="store_true", help="train a new policy even when one is cached")
+    parser.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    _common(parser)
+    args = parser.parse_args(argv)
+    clock = args.clock or "lockstep"
+    say = lambda text: print(text, file=sys.stderr, flush=True)  # noqa: E731
+    started = time.monotonic()
+    assets = Assets(Path(args.models), clock=clock, log=say)
+    try:
+        model = assets.model("wp-t", retrain=args.retrain)
+    except AssetError as exc:
+        print(f"decompgrind demo: {exc}", file=sys.stderr)
+        return 2
+    say(f"[demo] grinding {args.workpiece} with proposed (GCSP + LCFA {model.name}), recorded ...")
+    overrides = _overrides(args) + lcfa_model_override(model)
+    try:
+        with Cell(clock=clock, cell=args.cell or "cell0", overrides=overrides, config_file=args.config, record=True,
+                  log_dir=args.log_dir, endpoint=args.endpoint) as cell:
+            result = cell.run(args.workpiece, "proposed", args.seed, model=str(model))
+    except RunFailed as exc:
+        print(f"decompgrind demo: {exc}", file=sys.stderr)
+        return 1
+    result["wall_s"] = time.monotonic() - started
+    recordings = sorted((REPO_ROOT / "recordings").glob("*.mcap"), key=lambda p: p.stat().st_mtime)
+    result["recording"] = str(recordings[-1]) if recordings else None
+    if args.json:
+        print(json.dumps(json_ready(result)))
+    else:
+        print("\n".join(episode_lines(result)))
+        if result["recording"]:
+            print(f"recording: {result['recording']} (open it in Foxglove; `decompgrind info` summarises it)")
+        print(f"wall time: {result['wall_s']:.0f} s")
+    return 0 if result.get("ok") else 1

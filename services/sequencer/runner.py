@@ -1,0 +1,131 @@
+"""Run episodes on a real process set from a command line verb.
+
+``Cell`` starts (or joins) router + services as OS processes over Zenoh,
+lockstep by default, and runs episodes through the sequencer's ``seq/run``
+queryable from a client session of its own, exactly as any other client
+would. Optionally it records the follower's forces during an episode (the
+force figure of RQ2) from that same session.
+"""
+from __future__ import annotations
+
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+
+from decompgrind.services.launcher.procset import ProcessSet
+from decompgrind.shared import codec, keys, messages, runtime
+
+# Every service of a simulated cell; the recorder only when recording.
+CELL_SERVICES = ["simhw", "controller", "lcfa", "gcsp", "vision", "sequencer"]
+
+
+class RunFailed(RuntimeError):
+    pass
+
+
+class ForceTrace:
+    """Follower force samples (t, F_N, F_T) taken from hw/follower/state,
+    every ``every``-th tick, while armed."""
+
+    def __init__(self, every: int = 10):
+        self.every = every
+        self.samples: list[tuple[float, float, float]] = []
+        self.armed = False
+
+    def on_sample(self, sample) -> None:
+        if not self.armed:
+            return
+        try:
+            msg = codec.decode(sample.payload.to_bytes())
+            if msg.get("seq", 0) % self.every:
+                return
+            msg = messages.validate("ArmState", msg)
+        except codec.BadMessage:
+            return
+        self.samples.append((msg["t"], -msg["f"][0], msg["f"][1]))
+
+    def take(self) -> np.ndarray:
+        out = np.array(self.samples, dtype=float).reshape(-1, 3)
+        self.samples = []
+        return out
+
+
+class Cell:
+    def __init__(self, *, clock: str = "lockstep", cell: str = "cell0", overrides: list[str] | None = None,
+                 config_file: str | None = None, record: bool = False, log_dir: str | Path | None = None,
+                 endpoint: str | None = None, start_timeout_s: float = 180.0):
+        self.cell, self.clock = cell, clock
+        self.overrides = list(overrides or [])
+        self.config_file = config_file
+        self.record = record
+        self.log_dir = log_dir
+        self.endpoint = endpoint        # join a running set instead of starting one
+        self.start_timeout_s = start_timeout_s
+        self.procset: ProcessSet | None = None
+        self.session = None
+        self.force = ForceTrace()
+        self._sub = None
+
+    def __enter__(self) -> "Cell":
+        if self.endpoint is None:
+            services = CELL_SERVICES + (["recorder"] if self.record else [])
+            self.procset = ProcessSet(services, cell=self.cell, clock=self.clock, overrides=self.overrides,
+                                      config_file=self.config_file, log_dir=self.log_dir, restart=False)
+            self.procset.start(timeout=self.start_timeout_s)
+            self.endpoint = self.procset.endpoint
+        from decompgrind.services.launcher.procset import client_config
+        import zenoh
+        self.session = zenoh.open(client_config(self.endpoint))
+        self._sub = self.session.declare_subscriber(keys.key(self.cell, "hw/follower/state"), self.force.on_sample)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        try:
+            if self._sub is not None:
+                self._sub.undeclare()
+            if self.session is not None:
+                self.session.close()
+        finally:
+            if self.procset is not None:
+                self.procset.stop()
+
+    def query(self, rel: str, request: dict, timeout: float = 10.0) -> dict:
+        return runtime.query(self.session, keys.key(self.cell, rel), request, timeout)
+
+    def run(self, workpiece: str, method: str, seed: int = 0, protocol: str = "loop",
+            options: dict | None = None, model: str | None = None, forces: bool = False,
+            timeout_s: float = 7200.0) -> dict:
+        """One episode; the sequencer's result map (plus ``forces`` when asked)."""
+        req: dict[str, Any] = {"workpiece": workpiece, "method": method, "seed": int(seed), "protocol": protocol}
+        if options:
+            req["options"] = options
+        if model:
+            req["model"] = model
+        self.force.take()
+        self.force.armed = forces
+        try:
+            reply = self.query("seq/run", req, timeout=timeout_s)
+        except runtime.QueryFailed as exc:
+            raise RunFailed(str(exc)) from None
+        finally:
+            self.force.armed = False
+        result = dict(reply["result"])
+        if forces:
+            result["forces"] = self.force.take()
+        return result
+
+
+def lcfa_model_override(model: str | Path | None) -> list[str]:
+    """The setting that makes the lcfa service serve this checkpoint."""
+    if model is None:
+        return []
+    return [f'lcfa.model="{Path(model).resolve()}"']
+
+
+@contextmanager
+def cell_for(model: str | Path | None, **kw) -> Iterator[Cell]:
+    overrides = list(kw.pop("overrides", [])) + lcfa_model_override(model)
+    with Cell(overrides=overrides, **kw) as cell:
+        yield cell
