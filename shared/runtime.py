@@ -137,7 +137,25 @@ class Publisher:
         self.count += 1
 
 
-def zenoh_config(cfg: dict) -> zenoh.Config:
+def _insert_tls(conf: zenoh.Config, folder: Path, identity: str) -> None:
+    """Mutual TLS with the lab CA bundle and this identity's certificate, for
+    both the links this session opens and those it accepts (docs/security.md)."""
+    if not identity:
+        raise settings_mod.SettingsError("zenoh.certificates is set but zenoh.identity is empty")
+    files = {"ca": folder / "ca.pem", "cert": folder / f"{identity}.pem", "key": folder / f"{identity}.key"}
+    missing = [str(p) for p in files.values() if not p.is_file()]
+    if missing:
+        raise settings_mod.SettingsError(f"zenoh.certificates: missing {', '.join(missing)} (deploy/make-certs.sh)")
+    tls = {"root_ca_certificate": files["ca"], "enable_mtls": True,
+           "listen_certificate": files["cert"], "listen_private_key": files["key"],
+           "connect_certificate": files["cert"], "connect_private_key": files["key"]}
+    for name, value in tls.items():
+        conf.insert_json5(f"transport/link/tls/{name}", json.dumps(value if isinstance(value, bool) else str(value)))
+
+
+def zenoh_config(cfg: dict, service: str = "") -> zenoh.Config:
+    """The session's Zenoh config: the file, then the settings that override
+    it (mode, endpoints, TLS identity, access control)."""
     zc = cfg["zenoh"]
     path = settings_mod.resolve_path(zc["config"]) if zc["config"] else None
     if path is not None and not path.exists():
@@ -149,6 +167,14 @@ def zenoh_config(cfg: dict) -> zenoh.Config:
         conf.insert_json5("connect/endpoints", json.dumps(zc["connect"]))
     if zc["listen"]:
         conf.insert_json5("listen/endpoints", json.dumps(zc["listen"]))
+    if zc.get("certificates"):
+        _insert_tls(conf, settings_mod.resolve_path(zc["certificates"]), zc.get("identity") or service)
+    if zc.get("access_control"):
+        # A peer accepts direct links, so it enforces the router's rules too.
+        acl_path = settings_mod.resolve_path(zc["access_control"])
+        if not acl_path.is_file():
+            raise settings_mod.SettingsError(f"zenoh.access_control: {acl_path} does not exist")
+        conf.insert_json5("access_control", zenoh.Config.from_file(str(acl_path)).get_json("access_control"))
     return conf
 
 
@@ -188,7 +214,7 @@ class Node:
     # -- lifecycle
     def open(self) -> "Node":
         zenoh.init_log_from_env_or("error")
-        self.session = zenoh.open(zenoh_config(self.settings))
+        self.session = zenoh.open(zenoh_config(self.settings, self.service))
         self.serve(f"{self.service}/config", lambda _req: self.settings, schema="Any")
         self.serve(f"{self.service}/status", lambda _req: self.status(), schema="Any")
         return self

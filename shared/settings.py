@@ -35,6 +35,10 @@ COMMON: dict[str, Any] = {
         "connect": [],          # overrides connect/endpoints when non-empty
         "listen": [],           # overrides listen/endpoints when non-empty
         "mode": "",             # overrides mode when non-empty
+        # Mutual TLS (docs/security.md): a folder with ca.pem and <identity>.pem/.key.
+        "certificates": "",
+        "identity": "",         # certificate name; empty = the service's name
+        "access_control": "",   # a Zenoh config file whose access_control block this session enforces too
     },
     "log": {"level": "info", "json": False},
     "systemd": {"watchdog": True},
