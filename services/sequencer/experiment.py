@@ -1,0 +1,372 @@
+"""`decompgrind experiment {rq1,rq2,rq3,rq4,all} [--reps N]`: the paper's
+experiments in simulation, with tables and figures under results/.
+
+- RQ1 (WP-E1..E3): BCIL, BCIL-all, Rand-Hyb, CSP-Hyb, Proposed, each to its
+  own ending (the 5 % rule for cutting-plane methods, the demonstration's
+  duration for BCIL). Fig. shape_error (final error), Fig. result_shape
+  (error vs execution time), Table result_shape (final shapes, rendered).
+- RQ2 (WP-S1..S5): Demo-Speed-1, Demo-Speed-2, Proposed on the target plane
+  once (no observation; the time is grinding time; a force-limit stop is
+  final). Table simple_grinding, Fig. force (F_T error and F_N, t >= 3 s).
+- RQ3 (WP-E1..E3): Demo-Speed-1, Demo-Speed-2, Proposed in the loop until
+  the shape error reaches e_f + 0.2 (e_0 - e_f), e_0 and e_f the initial and
+  final errors of Proposed in RQ1. Table all_Execution_time.
+- RQ4 (WP-E2): Proposed with LCFA trained on WP-T vs on GCSP-segmented WP-E1
+  demonstrations, RQ3's ending. Table com_demo.
+
+Every episode runs over Zenoh on a lockstep process set (one per policy:
+the lcfa service serves one checkpoint); repetition i uses seed i. Each
+run's result is kept as JSON under results/runs/<rq>/ and reused when the
+command is run again (--fresh starts over), so an interrupted experiment
+resumes where it stopped.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from decompgrind.shared.settings import REPO_ROOT
+
+from . import methods
+from .assets import WP_E, AssetError, Assets
+from .report import json_ready
+from .runner import Cell, RunFailed, lcfa_model_override
+
+WP_S = ("WP-S1", "WP-S2", "WP-S3", "WP-S4", "WP-S5")
+RQ3_FRACTION = 0.2
+TARGET_FT_N = 4.0
+FORCE_PLOT_FROM_S = 3.0
+LABELS = {"proposed": "Proposed", "rand-hyb": "Rand-Hyb", "csp-hyb": "CSP-Hyb", "bcil": "BCIL",
+          "bcil-all": "BCIL-all", "demo-speed-1": "Demo-Speed-1", "demo-speed-2": "Demo-Speed-2",
+          "proposed-wpe": "Training WP-E"}
+
+# The paper's figures (tables.md), for the side-by-side tables: (time, in-limit %); None = "-".
+PAPER = {
+    "rq2": {
+        "demo-speed-1": {"WP-S1": (5.3, 0.1, 100), "WP-S2": (None, None, 0), "WP-S3": (None, None, 0),
+                         "WP-S4": (None, None, 0), "WP-S5": (None, None, 0)},
+        "demo-speed-2": {"WP-S1": (53.2, 0.2, 100), "WP-S2": (40.5, 0.3, 100), "WP-S3": (40.2, 0.6, 100),
+                         "WP-S4": (27.6, 0.1, 100), "WP-S5": (27.5, 0.1, 100)},
+        "proposed": {"WP-S1": (5.3, 0.1, 100), "WP-S2": (6.0, 0.2, 100), "WP-S3": (9.2, 0.2, 100),
+                     "WP-S4": (10.9, 0.3, 100), "WP-S5": (27.8, 2.5, 100)},
+    },
+    "rq3": {
+        "demo-speed-1": {"WP-E1": (405.7, 4.3, 20), "WP-E2": (569.4, 7.0, 16), "WP-E3": (178.7, 0.9, 100)},
+        "demo-speed-2": {"WP-E1": (243.8, 3.3, 100), "WP-E2": (212.6, 1.7, 100), "WP-E3": (239.6, 0.6, 100)},
+        "proposed": {"WP-E1": (182.6, 0.7, 100), "WP-E2": (192.3, 3.1, 100), "WP-E3": (180.0, 1.7, 100)},
+    },
+    "rq4": {"proposed-wpe": {"WP-E2": (259.3, 10.3, 60)}, "proposed": {"WP-E2": (192.3, 3.1, 100)}},
+}
+
+
+@dataclass
+class Study:
+    name: str
+    title: str
+    workpieces: tuple[str, ...]
+    methods: tuple[str, ...]
+    protocol: str = "loop"
+    forces: bool = False
+    needs_target: bool = False      # ends at RQ3's target error (from RQ1's Proposed)
+
+
+STUDIES = {
+    "rq1": Study("rq1", "RQ1: grinding performance with limited training data", WP_E,
+                 ("bcil", "bcil-all", "rand-hyb", "csp-hyb", "proposed")),
+    "rq2": Study("rq2", "RQ2: force adaptation on simple workpieces", WP_S,
+                 ("demo-speed-1", "demo-speed-2", "proposed"), protocol="single", forces=True),
+    "rq3": Study("rq3", "RQ3: time to a target shape error", WP_E,
+                 ("demo-speed-1", "demo-speed-2", "proposed"), needs_target=True),
+    "rq4": Study("rq4", "RQ4: workpieces used for LCFA training", ("WP-E2",),
+                 ("proposed-wpe", "proposed"), needs_target=True),
+}
+
+
+# --- statistics and formatting ------------------------------------------------------
+
+def mean_std(values: list[float]) -> tuple[float, float]:
+    arr = np.asarray([v for v in values if v is not None and math.isfinite(v)], dtype=float)
+    if not len(arr):
+        return math.nan, math.nan
+    return float(arr.mean()), float(arr.std())
+
+
+def fmt_ms(m: float, s: float, digits: int = 1) -> str:
+    return "-" if not math.isfinite(m) else f"{m:.{digits}f} +- {s:.{digits}f}"
+
+
+def rq3_target(rq1_proposed: list[dict]) -> float:
+    """e_f + 0.2 (e_0 - e_f) from RQ1's Proposed runs on one workpiece."""
+    e0 = mean_std([r["initial_error"] for r in rq1_proposed])[0]
+    ef = mean_std([r["final_error"] for r in rq1_proposed])[0]
+    return ef + RQ3_FRACTION * (e0 - ef)
+
+
+def cell_figures(runs: list[dict], protocol: str) -> dict:
+    """Mean +- std of one (method, workpiece) cell of a table. In the single
+    protocol (RQ2) a run stopped by the force limit has no time ('-' in
+    the paper); the cell shows '-' when any repetition was stopped."""
+    stopped = [r for r in runs if r["force_limit_stops"] > 0]
+    times = [r["execution_time_s"] for r in runs]
+    if protocol == "single" and stopped:
+        times = []
+    t_m, t_s = mean_std(times)
+    e_m, e_s = mean_std([r.get("final_error") for r in runs])
+    return {"n": len(runs), "time_mean": t_m, "time_std": t_s,
+            "in_limit_pct": 100.0 * mean_std([r["in_limit_segment_ratio"] for r in runs])[0],
+            "in_limit_samples_pct": 100.0 * mean_std([r["in_limit_sample_ratio"] for r in runs])[0],
+            "error_mean": e_m, "error_std": e_s,
+            "initial_error": mean_std([r.get("initial_error") for r in runs])[0],
+            "ft_max": max((r["ft_max"] for r in runs), default=math.nan),
+            "seeds": [r["seed"] for r in runs], "ends": [r["end"] for r in runs]}
+
+
+# --- the experiment -------------------------------------------------------------------
+
+@dataclass
+class Experiment:
+    out: Path
+    assets: Assets
+    reps: int = 3
+    clock: str = "lockstep"
+    overrides: list[str] = field(default_factory=list)
+    log_dir: Path | None = None
+    only_methods: tuple[str, ...] = ()
+    only_workpieces: tuple[str, ...] = ()
+    say: callable = print
+
+    def runs_dir(self, rq: str) -> Path:
+        return self.out / "runs" / rq
+
+    def run_file(self, rq: str, method: str, workpiece: str, seed: int) -> Path:
+        return self.runs_dir(rq) / f"{method}__{workpiece}__s{seed}.json"
+
+    def load_runs(self, rq: str) -> list[dict]:
+        d = self.runs_dir(rq)
+        return [json.loads(p.read_text()) for p in sorted(d.glob("*.json"))] if d.exists() else []
+
+    def plan(self, study: Study) -> list[tuple[str, str, int]]:
+        ms = [m for m in study.methods if not self.only_methods or m in self.only_methods]
+        ws = [w for w in study.workpieces if not self.only_workpieces or w in self.only_workpieces]
+        return [(m, w, seed) for m in ms for w in ws for seed in range(self.reps)]
+
+    def targets(self) -> dict[str, float]:
+        """RQ3's target error per workpiece, from RQ1's Proposed runs (run them
+        first when they are missing)."""
+        have = [r for r in self.load_runs("rq1") if r["method"] == "proposed"]
+        needed = [w for w in WP_E if not any(r["workpiece"] == w for r in have)]
+        if needed:
+            self.say(f"[rq3] RQ1's Proposed runs are needed for the target error: running them on {', '.join(needed)}")
+            self.execute(STUDIES["rq1"], [(m, w, s) for m, w, s in self.plan(STUDIES["rq1"])
+                                          if m == "proposed" and w in needed])
+            have = [r for r in self.load_runs("rq1") if r["method"] == "proposed"]
+        return {w: rq3_target([r for r in have if r["workpiece"] == w]) for w in WP_E
+                if any(r["workpiece"] == w for r in have)}
+
+    def execute(self, study: Study, todo: list[tuple[str, str, int]], targets: dict[str, float] | None = None) -> None:
+        pending = [(m, w, s) for m, w, s in todo if not self.run_file(study.name, m, w, s).exists()]
+        if not pending:
+            return
+        # one process set per policy the methods need (non-policy methods share the first)
+        groups: dict[str, list] = {}
+        for m, w, s in pending:
+            method = methods.get(m)
+            groups.setdefault(method.model or "", []).append((m, w, s))
+        if "" in groups:
+            shared = next((k for k in groups if k), "wp-t")
+            groups.setdefault(shared, []).extend(groups.pop(""))
+        total, done, started = len(pending), 0, time.monotonic()
+        for model_set, items in groups.items():
+            model = self.assets.model(model_set)
+            options_cache: dict[tuple[str, str], dict] = {}
+            for m, w, _s in items:
+                options_cache[(m, w)] = self.options(methods.get(m), w, targets)
+            self.say(f"[{study.name}] starting a process set with LCFA {model.name} for {len(items)} runs")
+            with Cell(clock=self.clock, overrides=self.overrides + lcfa_model_override(model),
+                      log_dir=self.log_dir) as cell:
+                for m, w, s in items:
+                    t0 = time.monotonic()
+                    label = f"[{study.name} {done + 1:3d}/{total}] {m:13s} {w} seed {s}"
+                    self.say(f"{label} ...")
+                    try:
+                        res = cell.run(w, m, s, study.protocol, options_cache[(m, w)], model=str(model),
+                                       forces=study.forces and s == 0)
+                    except RunFailed as exc:
+                        res = {"id": f"{w}.{m}.s{s}", "workpiece": w, "method": m, "seed": s, "ok": False,
+                               "end": f"run failed: {exc}", "protocol": study.protocol, "execution_time_s": math.nan,
+                               "segments": [], "force_limit_stops": 0, "in_limit_segment_ratio": 0.0,
+                               "in_limit_sample_ratio": 0.0, "ft_max": math.nan, "curve": []}
+                    res["model"] = model.name if methods.get(m).needs_policy else ""
+                    res["wall_s"] = time.monotonic() - t0
+                    self.save_run(study.name, res)
+                    done += 1
+                    eta = (time.monotonic() - started) / done * (total - done)
+                    err = res.get("final_error")
+                    self.say(f"{label}: {res['end']}, {res['execution_time_s']:.1f} s, error "
+                             f"{'-' if err is None else f'{err:.3f}'}, in-limit "
+                             f"{100 * res['in_limit_segment_ratio']:.0f} % (wall {res['wall_s']:.0f} s, "
+                             f"ETA {eta / 60:.0f} min)")
+
+    def options(self, method: methods.Method, workpiece: str, targets: dict[str, float] | None) -> dict:
+        out: dict = {}
+        if method.control == "speed":
+            out["speed_mm_s"] = self.assets.demo_speed(method.speed_from)
+        if method.planes == "replay":
+            out["replay"] = self.assets.replay(workpiece)
+        if targets is not None:
+            out["target_error"] = targets[workpiece]
+        return out
+
+    def save_run(self, rq: str, res: dict) -> None:
+        d = self.runs_dir(rq)
+        d.mkdir(parents=True, exist_ok=True)
+        stem = f"{res['method']}__{res['workpiece']}__s{res['seed']}"
+        cloud = res.pop("final_cloud", None)
+        if cloud is not None and len(cloud):
+            keep = np.random.default_rng(0).permutation(len(cloud))[:4000]
+            np.save(d / f"{stem}.cloud.npy", np.asarray(cloud, dtype=np.float32)[np.sort(keep)])
+        forces = res.pop("forces", None)
+        if forces is not None and len(forces):
+            np.save(d / f"{stem}.forces.npy", np.asarray(forces, dtype=np.float32))
+        (d / f"{stem}.json").write_text(json.dumps(json_ready(res), indent=1))
+
+    # -- one study
+    def study(self, name: str) -> dict:
+        study = STUDIES[name]
+        targets = self.targets() if study.needs_target else None
+        if name == "rq4" and targets is not None:
+            # RQ4's "Training WP-T" row is RQ3's Proposed on WP-E2: reuse those runs
+            self.execute(STUDIES["rq3"], [(m, w, s) for m, w, s in self.plan(study) if m == "proposed"], targets)
+            self.execute(study, [(m, w, s) for m, w, s in self.plan(study) if m != "proposed"], targets)
+        else:
+            self.execute(study, self.plan(study), targets)
+        runs = self.load_runs(name)
+        if name == "rq4":
+            runs += [r for r in self.load_runs("rq3") if r["method"] == "proposed" and r["workpiece"] == "WP-E2"]
+        summary = tables_for(study, runs, self.out, targets)
+        from . import figures
+        figures.for_study(study, runs, self.out, self.runs_dir(name))
+        return summary
+
+
+def tables_for(study: Study, runs: list[dict], out: Path, targets: dict[str, float] | None) -> dict:
+    """The study's table as markdown and CSV (ours beside the paper's); returns its figures."""
+    cells: dict[str, dict[str, dict]] = {}
+    for m in study.methods:
+        for w in study.workpieces:
+            rs = [r for r in runs if r["method"] == m and r["workpiece"] == w]
+            if rs:
+                cells.setdefault(m, {})[w] = cell_figures(rs, study.protocol)
+    paper = PAPER.get(study.name, {})
+    name = {"rq1": "rq1_final_error", "rq2": "table_simple_grinding", "rq3": "table_all_execution_time",
+            "rq4": "table_com_demo"}[study.name]
+    lines = [f"# {study.title}", ""]
+    csv = ["method,workpiece,reps,execution_time_mean_s,execution_time_std_s,in_limit_pct,in_limit_samples_pct,"
+           "final_error_mean_mm2,final_error_std_mm2,initial_error_mm2,ft_max_n,paper_time_s,paper_in_limit_pct"]
+    header = "| method | " + " | ".join(study.workpieces) + " |"
+    rule = "|---|" + "---|" * len(study.workpieces)
+    if study.name == "rq1":
+        lines += ["Final shape error (mm^2, mean +- std) and execution time (s); the paper gives these only as "
+                  "figures (Fig. shape_error, Fig. result_shape).", "", header, rule]
+        for m, row in cells.items():
+            lines.append(f"| {LABELS.get(m, m)} | " + " | ".join(
+                f"{fmt_ms(row[w]['error_mean'], row[w]['error_std'], 3)} ({fmt_ms(row[w]['time_mean'], row[w]['time_std'])} s)"
+                if w in row else "" for w in study.workpieces) + " |")
+        lines += ["", "Initial shape error (mm^2): " + ", ".join(
+            f"{w} {cells['proposed'][w]['initial_error']:.3f}" for w in study.workpieces
+            if 'proposed' in cells and w in cells['proposed'])]
+    else:
+        lines += ["Execution time (s, mean +- std; '-': stopped by the force limit) ; in-limit force ratio "
+                  "(% of segments). Paper values in brackets.", "", header, rule]
+        for m, row in cells.items():
+            entries = []
+            for w in study.workpieces:
+                if w not in row:
+                    entries.append("")
+                    continue
+                c = row[w]
+                p = paper.get(m, {}).get(w)
+                ptxt = "" if p is None else f" [{fmt_ms(p[0], p[1]) if p[0] is not None else '-'}; {p[2]}]"
+                entries.append(f"{fmt_ms(c['time_mean'], c['time_std'])}; {c['in_limit_pct']:.0f}{ptxt}")
+            lines.append(f"| {LABELS.get(m, m)} | " + " | ".join(entries) + " |")
+        if targets:
+            lines += ["", "Target shape error (mm^2, e_f + 0.2 (e_0 - e_f) from RQ1's Proposed): " + ", ".join(
+                f"{w} {targets[w]:.3f}" for w in study.workpieces if w in targets)]
+    lines += ["", "Ends per cell (seeds 0..): " + "; ".join(
+        f"{LABELS.get(m, m)}/{w}: {', '.join(c['ends'])}" for m, row in cells.items() for w, c in row.items())]
+    for m, row in cells.items():
+        for w, c in row.items():
+            p = paper.get(m, {}).get(w)
+            csv.append(",".join(str(v) for v in (
+                m, w, c["n"], _num(c["time_mean"]), _num(c["time_std"]), _num(c["in_limit_pct"]),
+                _num(c["in_limit_samples_pct"]), _num(c["error_mean"]), _num(c["error_std"]),
+                _num(c["initial_error"]), _num(c["ft_max"]),
+                "" if p is None or p[0] is None else p[0], "" if p is None else p[2])))
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"{name}.md").write_text("\n".join(lines) + "\n")
+    (out / f"{name}.csv").write_text("\n".join(csv) + "\n")
+    return {"table": name, "cells": cells, "targets": targets}
+
+
+def _num(v: float) -> str:
+    return "" if v is None or not math.isfinite(v) else f"{v:.4f}"
+
+
+def main(argv: list[str]) -> int:
+    from decompgrind.services.cli import add_settings_args, settings_overrides
+    parser = argparse.ArgumentParser(prog="decompgrind experiment", description=__doc__.split("\n\n")[0])
+    parser.add_argument("which", choices=("rq1", "rq2", "rq3", "rq4", "all"))
+    parser.add_argument("--reps", type=int, default=3, help="repetitions per method and workpiece (seeds 0..N-1)")
+    parser.add_argument("--out", default=str(REPO_ROOT / "results"), help="tables, figures and runs go here")
+    parser.add_argument("--models", default=str(REPO_ROOT / "models"), help="trained policies and demonstrations")
+    parser.add_argument("--fresh", action="store_true", help="discard the stored runs of the chosen studies first")
+    parser.add_argument("--methods", help="comma-separated subset of the studies' methods")
+    parser.add_argument("--workpieces", help="comma-separated subset of the studies' workpieces")
+    parser.add_argument("--hidden", type=int, help="LSTM units per layer for training (default: lcfa's setting)")
+    parser.add_argument("--layers", type=int, help="LSTM layers for training")
+    parser.add_argument("--epochs", type=int, help="maximum training epochs")
+    parser.add_argument("--log-dir", help="service logs")
+    add_settings_args(parser)
+    args = parser.parse_args(argv)
+    say = lambda text: print(text, file=sys.stderr, flush=True)  # noqa: E731
+    train_args = []
+    for flag in ("hidden", "layers", "epochs"):
+        if getattr(args, flag) is not None:
+            train_args += [f"--{flag}", str(getattr(args, flag))]
+    clock = args.clock or "lockstep"
+    overrides = [o for o in settings_overrides(args) if not o.startswith("clock=")]
+    assets = Assets(Path(args.models), clock=clock, train_args=train_args, overrides=overrides, log=say,
+                    log_dir=Path(args.log_dir) if args.log_dir else None)
+    exp = Experiment(out=Path(args.out), assets=assets, reps=args.reps, clock=clock, overrides=overrides,
+                     log_dir=Path(args.log_dir) if args.log_dir else None,
+                     only_methods=tuple(args.methods.split(",")) if args.methods else (),
+                     only_workpieces=tuple(args.workpieces.split(",")) if args.workpieces else (), say=say)
+    which = ["rq1", "rq2", "rq3", "rq4"] if args.which == "all" else [args.which]
+    if args.fresh:
+        for rq in which:
+            for p in exp.runs_dir(rq).glob("*"):
+                p.unlink()
+    started = time.monotonic()
+    summary = {}
+    try:
+        for rq in which:
+            say(f"== {STUDIES[rq].title}")
+            summary[rq] = exp.study(rq)
+    except AssetError as exc:
+        print(f"decompgrind experiment: {exc}", file=sys.stderr)
+        return 2
+    summary_file = exp.out / "summary.json"
+    old = json.loads(summary_file.read_text()) if summary_file.exists() else {}
+    old.update(json_ready(summary))
+    old["_meta"] = {"reps": args.reps, "clock": clock, "overrides": overrides, "train_args": train_args,
+                    "wall_s": time.monotonic() - started}
+    summary_file.write_text(json.dumps(old, indent=1))
+    say(f"done in {(time.monotonic() - started) / 60:.1f} min; tables and figures in {exp.out}")
+    return 0

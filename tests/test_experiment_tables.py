@@ -1,0 +1,80 @@
+"""Tables and figures of the experiment from stored runs (no cell needed)."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from decompgrind.services.sequencer import figures
+from decompgrind.services.sequencer.experiment import STUDIES, cell_figures, rq3_target, tables_for
+
+
+def run(method, wp, seed, time_s, error=None, stops=0, segments=2, protocol="loop", initial=20.0):
+    return {"id": f"{wp}.{method}.s{seed}", "method": method, "workpiece": wp, "seed": seed, "protocol": protocol,
+            "ok": True, "end": "converged" if not stops else "force_limit", "execution_time_s": time_s,
+            "final_error": error, "initial_error": initial if error is not None else None,
+            "force_limit_stops": stops, "in_limit_segment_ratio": 1 - stops / segments,
+            "in_limit_sample_ratio": 1.0 if not stops else 0.95, "ft_max": 9.4 if stops else 4.5,
+            "curve": [[50.0, initial], [time_s, error]] if error is not None else [],
+            "segments": [{}] * segments}
+
+
+def test_cell_figures_mean_std_and_in_limit():
+    rs = [run("proposed", "WP-E1", 0, 180.0, 1.0), run("proposed", "WP-E1", 1, 184.0, 1.2),
+          run("proposed", "WP-E1", 2, 182.0, 1.1, stops=1, segments=4)]
+    c = cell_figures(rs, "loop")
+    assert c["time_mean"] == pytest.approx(182.0)
+    assert c["time_std"] == pytest.approx(np.std([180, 184, 182]))
+    assert c["in_limit_pct"] == pytest.approx(100 * (1 + 1 + 0.75) / 3)
+    assert c["error_mean"] == pytest.approx(1.1)
+    assert c["seeds"] == [0, 1, 2]
+
+
+def test_single_protocol_force_limit_has_no_time():
+    rs = [run("demo-speed-1", "WP-S2", s, 4.0, stops=1, segments=1, protocol="single") for s in range(3)]
+    c = cell_figures(rs, "single")
+    assert math.isnan(c["time_mean"]) and c["in_limit_pct"] == 0.0
+
+
+def test_rq3_target_is_a_fifth_of_the_way_back_from_the_final_error():
+    rs = [run("proposed", "WP-E1", s, 180.0, error=e, initial=21.0) for s, e in enumerate((0.9, 1.0, 1.1))]
+    assert rq3_target(rs) == pytest.approx(1.0 + 0.2 * (21.0 - 1.0))
+
+
+def test_table_markdown_and_csv_carry_ours_and_the_papers(tmp_path):
+    study = STUDIES["rq2"]
+    runs = []
+    for s in range(3):
+        runs.append(run("proposed", "WP-S1", s, 5.2 + 0.1 * s, protocol="single", segments=1))
+        runs.append(run("demo-speed-1", "WP-S2", s, 3.0, stops=1, segments=1, protocol="single"))
+    out = tables_for(study, runs, tmp_path, None)
+    md = (tmp_path / "table_simple_grinding.md").read_text()
+    assert "5.3 +- 0.1; 100 [5.3 +- 0.1; 100]" in md
+    assert "-; 0 [-; 0]" in md
+    csv = (tmp_path / "table_simple_grinding.csv").read_text().splitlines()
+    assert csv[0].startswith("method,workpiece,reps,execution_time_mean_s")
+    row = next(r for r in csv if r.startswith("proposed,WP-S1"))
+    assert row.split(",")[3] == "5.3000"
+    assert out["cells"]["proposed"]["WP-S1"]["n"] == 3
+
+
+def test_figures_are_written(tmp_path):
+    study = STUDIES["rq1"]
+    runs_dir = tmp_path / "runs"
+    runs_dir.mkdir()
+    runs = [run(m, w, 0, 100.0 + i, error=1.0 + i) for i, m in enumerate(study.methods) for w in study.workpieces]
+    rng = np.random.default_rng(0)
+    for m in study.methods:
+        for w in study.workpieces:
+            np.save(runs_dir / f"{m}__{w}__s0.cloud.npy", rng.uniform(0, 10, (200, 3)).astype(np.float32))
+    made = figures.for_study(study, runs, tmp_path, runs_dir)
+    assert {p.name for p in made} == {"fig_shape_error.png", "fig_result_shape.png", "table_result_shape.png"}
+    assert all(p.stat().st_size > 5000 for p in made)
+    # RQ2's force figure: F_T and F_N traces of repetition 0
+    t = np.arange(0, 10, 0.01)
+    trace = np.column_stack([t, np.where(t > 1, 10.0, 0.0), np.where(t > 1, 4.0, 0.0)]).astype(np.float32)
+    np.save(runs_dir / "proposed__WP-S1__s0.forces.npy", trace)
+    made = figures.for_study(STUDIES["rq2"], [run("proposed", "WP-S1", 0, 5.0, protocol="single")], tmp_path,
+                             runs_dir)
+    assert [p.name for p in made] == ["fig_force.png"]
