@@ -190,15 +190,18 @@ class Cell:
         return self.states
 
     # -- sensor ----------------------------------------------------------------
-    def capture(self, view: int) -> dict:
-        """One sensor view of the current solid at the follower's pose; the
-        reply of hw/sensor/capture (the caller charges ``dwell_s``)."""
+    def capture_job(self, view: int) -> "CaptureJob":
+        """Snapshot what one sensor view needs (solid, pose, its own noise
+        stream) so that the rendering can run outside the cell's lock."""
         rng = np.random.default_rng([self.seed, 1, self.captures])
         self.captures += 1
-        pose = self.follower.pose()
-        points = self.sensor.capture(self.workpiece, self.solid.current_cuts(), pose, rng)
-        return {"t": self.t, "view": int(view), "points": points, "sensor_pose": list(self.sensor.pose),
-                "follower_pose": pose, "dwell_s": self.sensor.dwell_s}
+        return CaptureJob(self.sensor, self.workpiece, self.solid.current_cuts(), self.follower.pose(),
+                          rng, self.t, int(view))
+
+    def capture(self, view: int) -> dict:
+        """One sensor view now; the reply of hw/sensor/capture (the caller
+        charges ``dwell_s``)."""
+        return self.capture_job(view).run()
 
     def status(self) -> dict:
         s = self.solid
@@ -209,3 +212,16 @@ class Cell:
                 "removed_mm3": s.removed_volume(), "swept_mm3": s.swept_volume,
                 "estop": self.estopped, "leader_stopped": self.leader.braked,
                 "follower_stopped": self.follower.braked, "demonstrating": self.operator_active}
+
+
+class CaptureJob:
+    __slots__ = ("sensor", "workpiece", "cuts", "pose", "rng", "t", "view", "dwell_s")
+
+    def __init__(self, sensor: Sensor, workpiece: Workpiece, cuts, pose, rng, t: float, view: int):
+        self.sensor, self.workpiece, self.cuts, self.pose = sensor, workpiece, cuts, pose
+        self.rng, self.t, self.view, self.dwell_s = rng, t, view, sensor.dwell_s
+
+    def run(self) -> dict:
+        points = self.sensor.capture(self.workpiece, self.cuts, self.pose, self.rng)
+        return {"t": self.t, "view": self.view, "points": points, "sensor_pose": list(self.sensor.pose),
+                "follower_pose": list(self.pose), "dwell_s": self.dwell_s}
