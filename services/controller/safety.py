@@ -1,0 +1,136 @@
+"""Safety checks the controller runs every cycle, as pure functions and
+small classes (no I/O).
+
+- :func:`force_over_limit`: |F_T| of the follower over the limit (the
+  paper's 9 N) stops the segment and retracts.
+- :class:`PolicyFreshness`: a setpoint older than ``stale_policy_periods``
+  policy periods is stale (wall clock; in lockstep, ticks of cell time, and
+  the loop waits for the setpoint of each policy tick).
+- :class:`CommandGuard`: every command is finite and within the force,
+  velocity and workspace limits, or it is not sent: both arms get a brake
+  command instead, and the replacement is counted.
+- :func:`check_setpoint`: a setpoint outside the workspace, speed or force
+  limits is refused before it can reach the law.
+
+The e-stop latch and the policy liveliness live in ``supervisor.py``; the
+event kinds every component may publish on ``ctl/event`` are listed here.
+"""
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+from . import law
+from .law import Gains
+from .modes import Arm, Commands, Setpoint, with_xz
+from decompgrind.shared.codec import BadMessage
+
+EVENT_KINDS = (
+    "armed", "segment_started", "contact", "surface_reached", "duration_elapsed", "segment_ended",
+    "force_limit", "stale_policy", "policy_lost", "no_policy", "estop", "estop_released", "fault",
+    "peer_lost", "command_replaced", "move_started", "move_ended", "protective_stop", "timeout",
+)
+
+
+def force_over_limit(follower: Arm, limit_n: float) -> bool:
+    """The paper's stop rule: the tangential (Z) force over the limit."""
+    return abs(follower.f[1]) > limit_n
+
+
+class PolicyFreshness:
+    """Decides whether the latest setpoint may drive the follower."""
+
+    def __init__(self, cfg: dict, clock: str):
+        self.clock = clock
+        self.decimation = int(cfg["decimation"])
+        self.max_age_ticks = cfg["stale_policy_periods"] * self.decimation
+        self.max_age_s = self.max_age_ticks * cfg["period_s"]
+
+    def fresh(self, sp: Setpoint | None, k: int, wall_now: float) -> bool:
+        if sp is None:
+            return False
+        if self.clock == "lockstep":
+            return 0 <= k - sp.seq <= self.max_age_ticks
+        return wall_now - sp.received_wall <= self.max_age_s
+
+    def due(self, k: int) -> bool:
+        """Lockstep: at this tick the loop must have the setpoint of this very tick."""
+        return k % self.decimation == 0
+
+
+def check_setpoint(msg: dict, cfg: dict) -> None:
+    """Raise BadMessage for a setpoint that no arm may follow (the schema has
+    already checked types and finiteness)."""
+    z = msg["z_l_hat"]
+    lim = cfg["limits"]
+    lo, hi = lim["leader_workspace_min_m"], lim["leader_workspace_max_m"]
+    for axis, world in ((0, 0), (1, 2)):
+        if not lo[world] <= z[axis] <= hi[world]:
+            raise BadMessage(f"z_l_hat x[{axis}] = {z[axis]} m outside the workspace [{lo[world]}, {hi[world]}]")
+        if abs(z[2 + axis]) > lim["dx_max_m_s"][axis]:
+            raise BadMessage(f"z_l_hat dx[{axis}] = {z[2 + axis]} m/s over the limit {lim['dx_max_m_s'][axis]}")
+        if abs(z[4 + axis]) > lim["setpoint_f_max_n"]:
+            raise BadMessage(f"z_l_hat f[{axis}] = {z[4 + axis]} N over the limit {lim['setpoint_f_max_n']}")
+
+
+def _finite(values: Sequence[float]) -> bool:
+    return all(math.isfinite(v) for v in values)
+
+
+class CommandGuard:
+    """The last gate before the arms. ``check`` returns the commands to send
+    and, when they had to be replaced by a brake, the reason."""
+
+    def __init__(self, cfg: dict, g: Gains):
+        lim = cfg["limits"]
+        self.g = g
+        self.u_max = tuple(float(v) for v in lim["u_max_n"])
+        self.dx_max = tuple(float(v) for v in lim["dx_max_m_s"])
+        self.box = {arm: (tuple(float(v) for v in lim[f"{arm}_workspace_min_m"]),
+                          tuple(float(v) for v in lim[f"{arm}_workspace_max_m"]))
+                    for arm in ("leader", "follower")}
+        self.replaced = 0
+        self.last_reason = ""
+
+    def _arm_problem(self, name: str, u: Sequence[float], pose: Sequence[float], arm: Arm) -> str | None:
+        if not (_finite(u) and _finite(pose)):
+            return f"{name}: non-finite command"
+        lo, hi = self.box[name]
+        for axis, world in ((0, 0), (1, 2)):
+            if abs(u[axis]) > self.u_max[axis]:
+                return f"{name}: u[{axis}] = {u[axis]:.1f} N over {self.u_max[axis]}"
+            pushing = u[axis] * arm.dx[axis] > 0
+            if abs(arm.dx[axis]) > self.dx_max[axis] and pushing:
+                return f"{name}: speed {arm.dx[axis]:.3f} m/s over {self.dx_max[axis]} on axis {axis}"
+            x = arm.x[axis]
+            if (x < lo[world] and u[axis] < 0) or (x > hi[world] and u[axis] > 0):
+                return f"{name}: x[{axis}] = {x:.4f} m outside the workspace, pushed further out"
+        for i in range(3):
+            if not lo[i] <= pose[i] <= hi[i]:
+                return f"{name}: pose target [{i}] = {pose[i]:.4f} m outside the workspace"
+        return None
+
+    def brake(self, leader: Arm, follower: Arm, mode: str = "brake") -> Commands:
+        def clipped(u):
+            return tuple(max(-m, min(m, v)) for v, m in zip(u, self.u_max))
+        return Commands(clipped(law.brake_input(self.g, leader.dx)), clipped(law.brake_input(self.g, follower.dx)),
+                        self.clamp_pose("leader", with_xz(leader.pose, leader.x)),
+                        self.clamp_pose("follower", with_xz(follower.pose, follower.x)),
+                        leader.z(), mode)
+
+    def clamp_pose(self, arm: str, pose: Sequence[float]) -> tuple[float, ...]:
+        lo, hi = self.box[arm]
+        return tuple(max(lo[i], min(hi[i], pose[i])) for i in range(3)) + tuple(pose[3:])
+
+    def inside(self, arm: str, pose: Sequence[float]) -> bool:
+        lo, hi = self.box[arm]
+        return all(lo[i] <= pose[i] <= hi[i] for i in range(3))
+
+    def check(self, cmds: Commands, leader: Arm, follower: Arm) -> tuple[Commands, str | None]:
+        problem = (self._arm_problem("follower", cmds.u_f, cmds.pose_f, follower)
+                   or self._arm_problem("leader", cmds.u_l, cmds.pose_l, leader))
+        if problem is None:
+            return cmds, None
+        self.replaced += 1
+        self.last_reason = problem
+        return self.brake(leader, follower, mode=cmds.mode), problem

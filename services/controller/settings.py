@@ -1,0 +1,112 @@
+"""Controller settings (section ``[controller]``).
+
+Per-axis values are ``[normal X, tangential Z]``. Lengths in settings are in
+millimetres where the name says ``_mm``, otherwise SI (m, m/s, N, kg).
+"""
+DEFAULTS = {
+    # Control period: 1 kHz on simhw; UR e-series RTDE runs at 500 Hz (0.002).
+    "period_s": 0.001,
+    # Arm backend: "simhw" (the simulated cell over Zenoh) or "ur" (ur-rtde).
+    "backend": "simhw",
+    # The paper's gains for (hybrid), per axis [X, Z].
+    "kp": [360.0, 360.0],
+    "kd": [120.0, 120.0],
+    "kf": [1.0, 1.0],
+    # J in (hybrid), per axis (kg). One J for both arms: then the position
+    # terms cancel in u_l + u_f and force balance is exact at rest whatever
+    # the two arms weigh (simhw: leader 1.5 kg, follower 2.5 kg). The static
+    # position gap under a balanced load F is 2 F / (J Kp): 2.8 mm per N here.
+    "inertia_kg": [2.0, 2.0],
+    # Tangential force limit (the paper's 9 N): over it the segment stops.
+    "ft_limit_n": 9.0,
+    # A normal force over this counts as contact (segment figures, events).
+    "contact_n": 0.3,
+    # Segment termination (bi_error): |c_con.x - c*.x| < eps_mm for more than eps_steps steps.
+    "eps_mm": 0.05,
+    "eps_steps": 10,
+    # Policy: lcfa answers every `decimation` follower states (50 = 20 Hz at 1 kHz).
+    "decimation": 50,
+    # A setpoint older than this many policy periods is stale (wall clock).
+    "stale_policy_periods": 2.0,
+    # No setpoint within this many policy periods of the policy phase's start: no_policy.
+    "no_policy_periods": 10.0,
+    # Lockstep: how long (wall) to wait for the setpoint of tick k before calling
+    # it stale. Simulated time is frozen while waiting, so this only catches a
+    # hung peer; liveliness loss ends the wait at once.
+    "lockstep_setpoint_wait_s": 5.0,
+    # After a stale or lost policy: hold this long (cell time), then retract.
+    "policy_hold_s": 0.02,
+    # After any segment ending the follower retracts along -X by this much.
+    "retract_mm": 5.0,
+    # Gamma_sur^-1: leading face this far before the belt at the approach pose.
+    "clearance_mm": 2.0,
+    # Estop: both arms brake; the reply waits until they are at rest (or this long).
+    "brake_timeout_s": 0.5,
+    "rest_speed_mm_s": 0.5,
+    "move": {
+        "speed_mm_s": 20.0,          # translation speed of the reference
+        "accel_mm_s2": 200.0,        # its acceleration limit
+        "turn_rad_s": 0.5,           # orientation turn rate
+        "safe_x_mm": -40.0,          # X where no workpiece in any orientation touches the belt
+        "tolerance_mm": 0.2,         # position tolerance at the end of a move
+        "tolerance_rad": 0.01,       # orientation tolerance
+        "settle_speed_mm_s": 1.0,    # a move is done when slower than this
+        "default_timeout_s": 30.0,
+    },
+    "speed": {
+        "default_speed_mm_s": 0.4,   # Demo-Speed when a request gives none
+        # Demo-Speed is a robot at a set speed: a stiff servo, not the law's soft PD
+        "stiffness_n_m": 20000.0,
+        "damping_ns_m": 400.0,
+    },
+    "hybrid": {
+        "force_n": 4.0,              # default normal force reference
+        "force_max_n": 8.0,          # a request's force_n is clipped to this
+        "damping_ns_m": 50.0,        # virtual leader damping (the speed limit bounds the approach)
+        "max_speed_mm_s": 5.0,       # virtual leader's speed limit
+    },
+    "limits": {
+        "u_max_n": [60.0, 60.0],              # force-dimension command per axis
+        "dx_max_m_s": [0.1, 0.1],             # measured speed above this: brake
+        # [X, Y, Z] of each arm's pose. The follower's base face never passes
+        # the belt (X = 0); the leader may lead it by the static gap.
+        "follower_workspace_min_m": [-0.3, -0.2, -0.2],
+        "follower_workspace_max_m": [0.0, 0.2, 0.2],
+        "leader_workspace_min_m": [-0.3, -0.2, -0.25],
+        "leader_workspace_max_m": [0.08, 0.2, 0.25],
+        "setpoint_f_max_n": 50.0,             # |z_l_hat force| above this: rejected
+    },
+    # ctl/state every n-th cycle (1 = every cycle, 1 kHz).
+    "state_every": 1,
+    "ur": {
+        "leader_host": "192.168.1.10",        # UR3e
+        "follower_host": "192.168.1.11",      # UR5e
+        "frequency_hz": 500.0,
+        # Admittance: the force-dimension command u drives a virtual mass
+        # m dv/dt = u + f_ext - d v per axis; v goes to the robot with speedL.
+        "virtual_mass_kg": [10.0, 10.0],
+        "virtual_damping_ns_m": [50.0, 50.0],
+        "speedl_accel_m_s2": 1.0,
+        "speed_max_m_s": 0.05,
+        # Orientation and width (Y) follow pose_target with this gain (1/s).
+        "pose_gain": 2.0,
+        "turn_max_rad_s": 0.3,
+        # Robot base -> cell world, [X, Y, Z (m), rx, ry, rz] per arm.
+        "leader_base_to_world": [0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+        "follower_base_to_world": [0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+        # TCP = workpiece frame P (follower) / handle (leader), from the flange.
+        "leader_tcp": [0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+        "follower_tcp": [0.0, 0.0, 0.1, 0.0, 0.0, 0.0],
+        "follower_payload_kg": 0.5,
+        "follower_payload_cog_m": [0.0, 0.0, 0.05],
+        "leader_payload_kg": 0.0,
+        "leader_payload_cog_m": [0.0, 0.0, 0.0],
+        # +1 when getActualTCPForce reports the force the environment puts on
+        # the tool (what ArmState.f means); -1 when it reports the opposite.
+        "force_sign": 1.0,
+        "watchdog_hz": 100.0,
+        "stop_decel_m_s2": 10.0,
+        "zero_ft_at_start": True,
+    },
+    "realtime": {"fifo_priority": 0, "cpus": [], "mlockall": False},
+}
