@@ -88,3 +88,17 @@ def test_demo_speed_is_the_mean_normal_speed_in_contact():
     assert speed == pytest.approx(3.7)
     assert contact_s == pytest.approx(2.0)
     assert demo_speed_from_states(np.zeros((10, 6))) == (0.0, 0.0)
+
+
+def test_calibration_step_scales_k_r_with_the_time_ratio():
+    from decompgrind.services.sequencer.calibrate import fit_step
+    k_r, gain, ref = 0.268, 0.40, 0.30
+    # simulated times 10 % too long at 30 % density and 20 % too short at 60 %
+    times = {("demo-speed-1", "WP-S1"): 5.3 * 1.1, ("demo-speed-1", "WP-S2"): None}
+    times.update({("demo-speed-2", w): t * 0.8 for w, t in
+                  (("WP-S1", 53.2), ("WP-S2", 40.5), ("WP-S3", 40.2), ("WP-S4", 27.6), ("WP-S5", 27.5))})
+    new_k, new_gain, ratios = fit_step(k_r, gain, ref, times)
+    kr = lambda k, g, rho: k * (1 + g * (rho - ref))  # noqa: E731
+    assert kr(new_k, new_gain, 0.30) == pytest.approx(kr(k_r, gain, 0.30) / 1.1)
+    assert kr(new_k, new_gain, 0.60) == pytest.approx(kr(k_r, gain, 0.60) / 0.8)
+    assert ratios["ratio_speed_1"] == pytest.approx(1 / 1.1)
