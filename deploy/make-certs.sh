@@ -2,7 +2,7 @@
 # Lab certificate authority and per-service identities for mutual TLS on the
 # DecompGrind bus (docs/security.md).
 #
-#   deploy/make-certs.sh OUTDIR [--days N] [--new-ca] [NAME[=SAN,SAN...]]...
+#   deploy/make-certs.sh OUTDIR [--days N] [--new-ca | --retire-old-cas] [NAME[=SAN,SAN...]]...
 #
 # NAME is an identity: the certificate's common name, which the router's
 # access control (deploy/zenoh/tls/router.json5) matches. Without names the
@@ -23,26 +23,31 @@
 # is missing, not signed by the current CA, has other SANs than asked for, or
 # expires within 30 days. --new-ca starts a new current CA (rotation): the old
 # one stays in ca.pem until it expires, so hosts with old and new identities
-# keep talking while units are restarted one by one.
+# keep talking while units are restarted one by one. --retire-old-cas ends
+# a rotation: it drops every CA but the current one from ca.pem (their files
+# move to ca/retired/), and refuses while an identity in OUTDIR still needs one.
 set -euo pipefail
 
-usage() { echo "usage: $0 OUTDIR [--days N] [--new-ca] [NAME[=SAN,SAN...]]..." >&2; exit 2; }
+usage() { echo "usage: $0 OUTDIR [--days N] [--new-ca | --retire-old-cas] [NAME[=SAN,SAN...]]..." >&2; exit 2; }
 [ $# -ge 1 ] || usage
 out="$1"; shift
 days=825          # identity validity (about 27 months)
 ca_days=3650      # CA validity: long, so rotations overlap comfortably
 renew_within=$((30 * 24 * 3600))
 new_ca=0
+retire=0
 names=()
 while [ $# -gt 0 ]; do
   case "$1" in
     --days) [ $# -ge 2 ] || usage; days="$2"; shift 2 ;;
     --new-ca) new_ca=1; shift ;;
+    --retire-old-cas) retire=1; shift ;;
     -h|--help) usage ;;
     -*) echo "$0: unknown option $1" >&2; usage ;;
     *) names+=("$1"); shift ;;
   esac
 done
+[ "$new_ca" = 1 ] && [ "$retire" = 1 ] && { echo "$0: --new-ca and --retire-old-cas do not go together" >&2; exit 2; }
 [[ "$days" =~ ^[0-9]+$ ]] && [ "$days" -ge 1 ] || { echo "$0: --days must be a positive integer" >&2; exit 2; }
 command -v openssl >/dev/null || { echo "$0: openssl is not installed (apt-get install openssl)" >&2; exit 1; }
 
@@ -59,7 +64,8 @@ umask 077
 mkdir -p "$out/ca"
 cadir="$out/ca"
 
-new_key() { openssl genpkey -algorithm EC -pkeyopt ec_paramgen_curve:P-256 -out "$1" 2>/dev/null; }
+new_key() { openssl genpkey -algorithm EC -pkeyopt ec_paramgen_curve:P-256 -out "$1"; }
+same_key() { [ "$(openssl x509 -in "$1" -noout -pubkey)" = "$(openssl pkey -in "$2" -pubout)" ]; }
 
 # --- the current CA ---------------------------------------------------------
 if [ "$new_ca" = 1 ] || [ ! -s "$cadir/current.pem" ]; then
@@ -72,21 +78,11 @@ if [ "$new_ca" = 1 ] || [ ! -s "$cadir/current.pem" ]; then
     -addext "basicConstraints=critical,CA:TRUE,pathlen:0" \
     -addext "keyUsage=critical,keyCertSign,cRLSign" \
     -addext "subjectKeyIdentifier=hash" \
-    -out "$cadir/ca-$stamp.pem" 2>/dev/null
+    -out "$cadir/ca-$stamp.pem"
   ln -sfn "ca-$stamp.pem" "$cadir/current.pem"
   ln -sfn "ca-$stamp.key" "$cadir/current.key"
   echo "make-certs: new CA $cadir/ca-$stamp.pem" >&2
 fi
-
-# --- the trust bundle: every CA that has not expired ------------------------
-bundle="$(mktemp "$out/.ca.pem.XXXXXX")"
-for ca in "$cadir"/ca-*.pem; do
-  if openssl x509 -in "$ca" -noout -checkend 0 >/dev/null; then
-    cat "$ca" >> "$bundle"
-  fi
-done
-chmod 644 "$bundle"
-mv -f "$bundle" "$out/ca.pem"
 
 # --- identities ----------------------------------------------------------------
 issued=0
@@ -101,12 +97,12 @@ for spec in "${names[@]}"; do
   cert="$out/$name.pem"; key="$out/$name.key"; sanfile="$cadir/$name.sans"
   if [ -s "$cert" ] && [ -s "$key" ] && [ "$(cat "$sanfile" 2>/dev/null)" = "$sans" ] \
      && openssl verify -CAfile "$cadir/current.pem" "$cert" >/dev/null 2>&1 \
-     && openssl x509 -in "$cert" -noout -checkend "$renew_within" >/dev/null; then
+     && openssl x509 -in "$cert" -noout -checkend "$renew_within" >/dev/null && same_key "$cert" "$key"; then
     continue
   fi
   new_key "$key.new"
   csr="$(mktemp)"; ext="$(mktemp)"
-  openssl req -new -sha256 -key "$key.new" -subj "/O=DecompGrind lab/CN=$name" -out "$csr" 2>/dev/null
+  openssl req -new -sha256 -key "$key.new" -subj "/O=DecompGrind lab/CN=$name" -out "$csr"
   cat > "$ext" <<EOF
 basicConstraints=critical,CA:FALSE
 keyUsage=critical,digitalSignature,keyAgreement
@@ -127,4 +123,35 @@ EOF
   issued=$((issued + 1))
   echo "make-certs: issued $name ($sans)" >&2
 done
+
+# --- retiring the CAs before the current one ----------------------------------
+if [ "$retire" = 1 ]; then
+  stale=()
+  for cert in "$out"/*.pem; do
+    [ "$(basename "$cert")" = ca.pem ] && continue
+    openssl verify -CAfile "$cadir/current.pem" "$cert" >/dev/null 2>&1 || stale+=("$(basename "$cert" .pem)")
+  done
+  if [ ${#stale[@]} -gt 0 ]; then
+    echo "$0: not retiring: ${stale[*]} not signed by the current CA yet (re-run without --retire-old-cas first)" >&2
+    exit 1
+  fi
+  current="$(readlink "$cadir/current.pem")"
+  mkdir -p "$cadir/retired"
+  for ca in "$cadir"/ca-*.pem; do
+    [ "$(basename "$ca")" = "$current" ] && continue
+    mv -f "$ca" "${ca%.pem}.key" "$cadir/retired/" 2>/dev/null || true
+    echo "make-certs: retired $(basename "$ca")" >&2
+  done
+fi
+
+# --- the trust bundle: every CA that has not expired ------------------------
+bundle="$(mktemp "$out/.ca.pem.XXXXXX")"
+for ca in "$cadir"/ca-*.pem; do
+  if openssl x509 -in "$ca" -noout -checkend 0 >/dev/null; then
+    cat "$ca" >> "$bundle"
+  fi
+done
+chmod 644 "$bundle"
+mv -f "$bundle" "$out/ca.pem"
+
 echo "make-certs: $out: ${#names[@]} identities, $issued issued now" >&2

@@ -187,17 +187,21 @@ class Party:
         return self.events
 
 
+def spawn_party(name: str, identity: str, certs: Path, endpoint: str, *args: str) -> Party:
+    cmd = [PY, __file__, "--identity", identity, "--certs", str(certs), "--endpoint", endpoint, *args]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO,
+                            env={**os.environ, "RUST_LOG": "error"}, start_new_session=True)
+    return Party(proc, name)
+
+
 @pytest.fixture
 def party(certs, tls_router):
+    """party(name, identity, *args, endpoint=None, certs_dir=None) -> Party, stopped at the end."""
     started: list[Party] = []
 
     def start(name: str, identity: str, *args: str, endpoint: str | None = None,
               certs_dir: Path | None = None) -> Party:
-        cmd = [PY, __file__, "--identity", identity, "--certs", str(certs_dir or certs),
-               "--endpoint", endpoint or tls_router, *args]
-        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO,
-                                env={**os.environ, "RUST_LOG": "error"}, start_new_session=True)
-        started.append(Party(proc, name))
+        started.append(spawn_party(name, identity, certs_dir or certs, endpoint or tls_router, *args))
         return started[-1]
 
     yield start
@@ -205,28 +209,38 @@ def party(certs, tls_router):
         p.stop()
 
 
+class TlsRouter:
+    """`decompgrind run router` with the lab's TLS router config on a free port."""
+
+    def __init__(self, certs: Path, log: Path):
+        from conftest import free_port, BIN
+        self.endpoint = f"tls/127.0.0.1:{free_port()}"
+        with open(log, "wb") as fh:
+            self.proc = subprocess.Popen(
+                [str(BIN), "run", "router", "--set", f'zenoh.config="{ZFILE["router"]}"',
+                 "--set", f'zenoh.listen=["{self.endpoint}"]', "--set", f'zenoh.certificates="{certs}"'],
+                stdout=fh, stderr=subprocess.STDOUT, cwd=REPO, start_new_session=True)
+        try:
+            wait_router_alive(certs, self.endpoint, self.proc, log)
+        except Exception:
+            self.stop()
+            raise
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+
+
 @pytest.fixture(scope="module")
 def tls_router(certs, tmp_path_factory):
-    """`decompgrind run router` with the lab's TLS router config on a free port."""
-    from conftest import free_port, BIN
-    port = free_port()
-    endpoint = f"tls/127.0.0.1:{port}"
-    log = tmp_path_factory.mktemp("router") / "router.log"
-    with open(log, "wb") as fh:
-        proc = subprocess.Popen([str(BIN), "run", "router", "--set", f'zenoh.config="{ZFILE["router"]}"',
-                                 "--set", f'zenoh.listen=["{endpoint}"]', "--set", f'zenoh.certificates="{certs}"'],
-                                stdout=fh, stderr=subprocess.STDOUT, cwd=REPO, start_new_session=True)
-    try:
-        wait_router_alive(certs, endpoint, proc, log)
-        yield endpoint
-    finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(5)
+    router = TlsRouter(certs, tmp_path_factory.mktemp("router") / "router.log")
+    yield router.endpoint
+    router.stop()
 
 
 def wait_router_alive(certs: Path, endpoint: str, proc: subprocess.Popen, log: Path) -> None:
@@ -334,15 +348,47 @@ def test_everyone_with_a_certificate_may_read(party):
 def test_rogue_cannot_fake_liveliness(party, certs, tls_router):
     import zenoh
     from decompgrind.shared import runtime, settings
-    rogue = party("rogue", "rogue", "--mode", "client", "--token", K["alive/controller"], "--sub", "grind/x")
+    real = party("controller", "controller", "--mode", "client", "--token", K["alive/controller"])
+    rogue = party("rogue", "rogue", "--mode", "client", "--token", f"grind/{CELL}/alive/vision")
+    real.wait_for("ready")
     rogue.wait_for("ready")
     cfg = settings.load("recorder", env={}, overrides=[
         f'zenoh.config="{ZFILE["client"]}"', f'zenoh.connect=["{tls_router}"]', f'zenoh.certificates="{certs}"'])
     with zenoh.open(runtime.zenoh_config(cfg, "sequencer")) as s:
-        router_seen = any(r.ok is not None for r in s.liveliness().get(f"grind/{CELL}/alive/router", timeout=2))
-        fake_seen = any(r.ok is not None for r in s.liveliness().get(K["alive/controller"], timeout=2))
-    rogue.stop()
-    assert router_seen and not fake_seen
+        seen = {str(r.ok.key_expr) for r in s.liveliness().get(f"grind/{CELL}/alive/*", timeout=2) if r.ok is not None}
+    assert seen == {f"grind/{CELL}/alive/router", K["alive/controller"]}, seen
+
+
+def test_ca_rotation_overlaps(tmp_path):
+    """docs/security.md's rotation: after --new-ca the bundle holds both CAs,
+    so a host still on an old identity keeps its link once it has the new
+    bundle; a host that still has only the old bundle cannot check the
+    router's new certificate (which is why the bundle goes out first)."""
+    import shutil
+    lab = tmp_path / "lab"
+    run_make_certs(lab, "router", "recorder")
+    old = tmp_path / "old"                     # a host before the rotation
+    old.mkdir()
+    for name in ("ca.pem", "recorder.pem", "recorder.key"):
+        shutil.copy(lab / name, old / name)
+    run_make_certs(lab, "router", "recorder", extra=["--new-ca"])
+    assert (lab / "ca.pem").read_text().count("BEGIN CERTIFICATE") == 2
+    mixed = tmp_path / "mixed"                 # new bundle, identity not re-issued yet
+    mixed.mkdir()
+    shutil.copy(lab / "ca.pem", mixed / "ca.pem")
+    for name in ("recorder.pem", "recorder.key"):
+        shutil.copy(old / name, mixed / name)
+
+    router = TlsRouter(lab, tmp_path / "router.log")   # already on the new CA
+    try:
+        parties = {folder.name: spawn_party(folder.name, "recorder", folder, router.endpoint, "--fail-fast")
+                   for folder in (mixed, old, lab)}
+        outcome = {name: p.wait_for("open")["open"] for name, p in parties.items()}
+        for p in parties.values():
+            p.stop()
+    finally:
+        router.stop()
+    assert outcome == {"mixed": "ok", "old": "failed", "lab": "ok"}, outcome
 
 
 if __name__ == "__main__":
