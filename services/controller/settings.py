@@ -34,6 +34,10 @@ DEFAULTS = {
     # it stale. Simulated time is frozen while waiting, so this only catches a
     # hung peer; liveliness loss ends the wait at once.
     "lockstep_setpoint_wait_s": 5.0,
+    # The arms are lost when no state came for this long (wall clock) ...
+    "stale_state_s": 0.1,
+    # ... or, in lockstep, when the next tick did not come for this long.
+    "lockstep_state_wait_s": 10.0,
     # After a stale or lost policy: hold this long (cell time), then retract.
     "policy_hold_s": 0.02,
     # After any segment ending the follower retracts along -X by this much.

@@ -168,8 +168,9 @@ class Supervisor:
             return []
         return self.job.end(t, reason, leader, follower, detail)
 
-    def abandon(self, reason: str, t: float) -> tuple[dict | None, str | None]:
-        """The arms are gone (no states): finish the job without stepping it."""
+    def abandon(self, reason: str, t: float) -> tuple[str | None, dict | None]:
+        """The arms are gone or were reset under the job: finish it without
+        stepping it. Returns (kind, reply), (None, None) when idle."""
         job, kind = self.job, self.job_kind
         if job is None:
             return None, None
@@ -180,5 +181,12 @@ class Supervisor:
                 job.reason = reason
             reply = job.make_reply()
             reply["reason"], reply["ok"] = reason, False
-            return reply, kind
-        return {"ok": False, "reason": reason, "t": t}, kind
+            return kind, reply
+        return kind, {"ok": False, "reason": reason, "t": t}
+
+    def cell_reset(self, t: float) -> tuple[str | None, dict | None]:
+        """The (simulated) cell was reset: arms at a new pose, its e-stop
+        cleared. A job that was running ends with reason fault."""
+        self.idle = None
+        self.estopped, self.estop_reason = False, ""
+        return self.abandon("fault", t)
