@@ -1,0 +1,112 @@
+"""deploy/systemd: the units as deploy/install-systemd.sh renders them, checked
+by `systemd-analyze verify` (which exits 0 on unknown directives and only
+warns, so any output at all is a failure). The ExecStart binary is this
+checkout's .venv/bin/decompgrind, so verify also checks that it exists."""
+from __future__ import annotations
+
+import configparser
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from decompgrind.shared import graph
+
+REPO = Path(__file__).resolve().parents[1]
+INSTALL = REPO / "deploy/install-systemd.sh"
+
+
+def analyze() -> str:
+    exe = shutil.which("systemd-analyze")
+    if exe is None:
+        pytest.fail("systemd-analyze is missing: apt-get install systemd (deploy/setup.sh does it as root)")
+    return exe
+
+
+def render(dest: Path, host: str = "arms", *extra: str) -> Path:
+    subprocess.run(["bash", str(INSTALL), host, "--render-only", str(dest), "--prefix", str(REPO),
+                    "--etc", str(dest / "etc"), *extra], check=True, capture_output=True, text=True, timeout=60)
+    return dest
+
+
+def verify(*units: Path) -> str:
+    done = subprocess.run([analyze(), "verify", "--man=no", *map(str, units)],
+                          capture_output=True, text=True, timeout=120)
+    return (done.stdout + done.stderr).strip() + ("" if done.returncode == 0 else f"\n(exit {done.returncode})")
+
+
+@pytest.fixture(scope="module")
+def units(tmp_path_factory) -> Path:
+    return render(tmp_path_factory.mktemp("units"))
+
+
+def instance(units: Path, service: str) -> Path:
+    return units / f"decompgrind@{service}.service"
+
+
+def test_every_unit_verifies_clean(units):
+    paths = [instance(units, s) for s in graph.load().services] + [units / "decompgrind.target"]
+    assert verify(*paths) == ""
+
+
+def test_verify_reports_what_it_should(units, tmp_path):
+    # The check above means something only if this systemd does complain:
+    # an unknown directive in the controller's drop-in and a missing binary.
+    bad = tmp_path / "bad"
+    shutil.copytree(units, bad)
+    dropin = bad / "decompgrind@controller.service.d/realtime.conf"
+    dropin.write_text(dropin.read_text() + "CPUSchedulingPriorty=80\n")
+    assert "CPUSchedulingPriorty" in verify(instance(bad, "controller"))
+    template = bad / "decompgrind@.service"
+    template.write_text(template.read_text().replace(str(REPO / ".venv/bin/decompgrind"), str(tmp_path / "missing")))
+    assert "missing" in verify(instance(bad, "router"))
+
+
+def test_rendering_leaves_no_placeholder(units):
+    for path in units.rglob("*"):
+        if path.is_file():
+            assert "@" not in path.read_text().replace("decompgrind@", ""), path
+
+
+def read_unit(*paths: Path) -> dict[str, dict[str, str]]:
+    """The unit's directives, drop-ins applied in order (later ones win)."""
+    merged: dict[str, dict[str, str]] = {}
+    for path in paths:
+        parser = configparser.ConfigParser(strict=False, interpolation=None, delimiters=("=",))
+        parser.optionxform = str
+        parser.read(path)
+        for section in parser.sections():
+            merged.setdefault(section, {}).update(parser[section])
+    return merged
+
+
+def test_service_unit_contract(units):
+    unit = read_unit(units / "decompgrind@.service")
+    svc = unit["Service"]
+    assert svc["Type"] == "notify" and svc["Restart"] == "on-failure"
+    assert float(svc["WatchdogSec"]) > 0 and float(svc["RestartSec"]) > 0
+    assert svc["ExecStart"].split()[:3] == [str(REPO / ".venv/bin/decompgrind"), "run", "%i"]
+    assert svc["EnvironmentFile"]  # host.env, then the optional <service>.env
+    assert int(unit["Unit"]["StartLimitBurst"]) > 0 and int(unit["Unit"]["StartLimitIntervalSec"]) > 0
+    assert unit["Install"]["WantedBy"] == "decompgrind.target"
+
+
+def test_controller_runs_realtime(units, tmp_path):
+    controller = read_unit(units / "decompgrind@.service", units / "decompgrind@controller.service.d/realtime.conf")
+    svc = controller["Service"]
+    assert svc["CPUSchedulingPolicy"] == "fifo"
+    # prepare() may ask for the same priority as the unprivileged service user
+    assert 1 <= int(svc["CPUSchedulingPriority"]) <= int(svc["LimitRTPRIO"]) <= 99
+    assert svc["LimitMEMLOCK"] == "infinity"
+    assert svc["CPUAffinity"].split()  # the last CPUs of the machine by default
+    # --controller-cpus picks them explicitly
+    chosen = render(tmp_path / "u", "arms", "--controller-cpus", "0")
+    assert read_unit(chosen / "decompgrind@controller.service.d/realtime.conf")["Service"]["CPUAffinity"] == "0"
+    assert verify(instance(chosen, "controller")) == ""
+
+
+def test_install_refuses_unknown_host(tmp_path):
+    done = subprocess.run(["bash", str(INSTALL), "nosuchhost", "--render-only", str(tmp_path)],
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and "no host 'nosuchhost'" in done.stderr
