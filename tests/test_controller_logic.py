@@ -152,6 +152,9 @@ def test_move_to_pose_turns_only_behind_the_safe_x():
         if move.done:
             break
     assert move.done
+    for _ in range(1000):                 # the leader, mirrored, arrives too
+        leader, follower = cell.arms()
+        cell.step(move.update(cell.t, DT, modes.Inputs(leader, follower)))
     leader, follower = cell.arms()
     assert follower.x == pytest.approx((target[0], target[2]), abs=2e-4)
     assert leader.x == pytest.approx((target[0], target[2]), abs=2e-4)
@@ -218,11 +221,16 @@ def test_command_guard_replaces_bad_commands_by_a_brake():
     for bad_u in ((math.nan, 0.0), (0.0, math.inf), (500.0, 0.0)):
         cmds, problem = guard.check(modes.Commands((0.0, 0.0), bad_u, arm.pose, arm.pose, arm.z(), "hold"), arm, arm)
         assert problem and cmds.u_f == law.brake_input(GAINS, arm.dx)
-    outside = modes.Commands((0.0, 0.0), (0.0, 0.0), arm.pose, (0.01,) + arm.pose[1:], arm.z(), "hold")
-    assert guard.check(outside, arm, arm)[1]
+    ahead = modes.Commands((0.0, 0.0), (0.0, 0.0), arm.pose, (0.01,) + arm.pose[1:], arm.z(), "demonstrate")
+    assert guard.check(ahead, arm, arm)[1] is None          # X of a pose target is only the law's reference
+    wide = modes.Commands((0.0, 0.0), (0.0, 0.0), arm.pose, (-0.02, 0.5) + arm.pose[2:], arm.z(), "hold")
+    assert guard.check(wide, arm, arm)[1]                   # Y is followed: it must be inside
+    beyond = modes.Arm(0.0, 0, (0.001, 0.0), (0.0, 0.0), (0.0, 0.0), (0.001, 0.0, 0.0, 0.0, 0.0, 0.0))
+    assert guard.check(modes.Commands((0.0, 0.0), (1.0, 0.0), arm.pose, beyond.pose, arm.z(), "hold"), arm, beyond)[1]
+    assert guard.check(modes.Commands((0.0, 0.0), (-1.0, 0.0), arm.pose, beyond.pose, arm.z(), "hold"), arm, beyond)[1] is None
     fast = modes.Arm(0.0, 0, (-0.02, 0.0), (0.5, 0.0), (0.0, 0.0), arm.pose)
     assert guard.check(modes.Commands((0.0, 0.0), (5.0, 0.0), arm.pose, arm.pose, arm.z(), "hold"), arm, fast)[1]
-    assert guard.replaced == 5
+    assert guard.replaced == 6
 
 
 def test_setpoint_limits():

@@ -232,14 +232,19 @@ def safe_path(start: Sequence[float], target: Sequence[float], safe_x_m: float,
 
 
 class ArmPath:
-    """The reference of one arm along :func:`safe_path`, leg after leg."""
+    """The reference of one arm, leg after leg: along :func:`safe_path` for
+    the follower (it carries the workpiece to the belt), straight for the
+    leader (nothing stands in its way)."""
 
-    def __init__(self, start: Sequence[float], target: Sequence[float], move_cfg: dict):
+    def __init__(self, start: Sequence[float], target: Sequence[float], move_cfg: dict, safe: bool = True):
         self.target = tuple(float(v) for v in target)
         speed = move_cfg["speed_mm_s"] * MM
         accel = move_cfg["accel_mm_s2"] * MM
         tol_m = move_cfg["tolerance_mm"] * MM
-        points = safe_path(start, target, move_cfg["safe_x_mm"] * MM, tol_m, move_cfg["tolerance_rad"])
+        if safe:
+            points = safe_path(start, target, move_cfg["safe_x_mm"] * MM, tol_m, move_cfg["tolerance_rad"])
+        else:
+            points = [tuple(float(v) for v in start), self.target]
         self.legs = [_Leg(a, b, speed, accel, move_cfg["turn_rad_s"]) for a, b in zip(points, points[1:])]
         self.duration = sum(leg.duration for leg in self.legs)
         self._index, self._leg_start = 0, 0.0
@@ -260,15 +265,18 @@ def at_pose(arm: Arm, target: Sequence[float], tol_m: float, tol_rad: float, set
 
 
 class MoveTo:
-    """Follower (and leader, mirrored: the same target in its own space) to a
-    pose along the safe path; ``done`` once both are there and settled."""
+    """The follower to a pose along the safe path, the leader mirrored (the
+    same target in its own space, straight there). ``done`` once the
+    follower is there and settled: the leader, which may trail it by the
+    static gap of a demonstration, need not hold up the job; every job plans
+    from wherever it is."""
     name = "move"
 
     def __init__(self, g: Gains, move_cfg: dict, t: float, leader: Arm, follower: Arm, target: Sequence[float],
                  name: str = "move"):
         self.g, self.t0, self.name = g, t, name
         self.target = tuple(float(v) for v in target)
-        self.path_l = ArmPath(leader.pose, self.target, move_cfg)
+        self.path_l = ArmPath(leader.pose, self.target, move_cfg, safe=False)
         self.path_f = ArmPath(follower.pose, self.target, move_cfg)
         self.tol_m = move_cfg["tolerance_mm"] * MM
         self.tol_rad = move_cfg["tolerance_rad"]
@@ -282,9 +290,8 @@ class MoveTo:
         l, f = inp.leader, inp.follower
         u_l = law.tracking_input(self.g, (ref_l[0], ref_l[2]), v_l, l.x, l.dx)
         u_f = law.tracking_input(self.g, (ref_f[0], ref_f[2]), v_f, f.x, f.dx)
-        if (not self.done and elapsed >= max(self.path_l.duration, self.path_f.duration)
-                and at_pose(f, self.target, self.tol_m, self.tol_rad, self.settle)
-                and at_pose(l, self.target, self.tol_m, self.tol_rad, self.settle)):
+        if (not self.done and elapsed >= self.path_f.duration
+                and at_pose(f, self.target, self.tol_m, self.tol_rad, self.settle)):
             self.done = True
         return Commands(u_l, u_f, ref_l, ref_f, l.z(), self.name)
 

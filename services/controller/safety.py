@@ -105,9 +105,10 @@ class CommandGuard:
             x = arm.x[axis]
             if (x < lo[world] and u[axis] < 0) or (x > hi[world] and u[axis] > 0):
                 return f"{name}: x[{axis}] = {x:.4f} m outside the workspace, pushed further out"
-        for i in range(3):
-            if not lo[i] <= pose[i] <= hi[i]:
-                return f"{name}: pose target [{i}] = {pose[i]:.4f} m outside the workspace"
+        # Of the pose target the arm follows Y and the orientation; its X and Z
+        # only report the law's reference (the force command drives them).
+        if not lo[1] <= pose[1] <= hi[1]:
+            return f"{name}: pose target Y = {pose[1]:.4f} m outside the workspace"
         return None
 
     def brake(self, leader: Arm, follower: Arm, mode: str = "brake") -> Commands:

@@ -169,6 +169,7 @@ class SegmentRun:
         self.t_phase = t
         self.policy_started: float | None = None
         self.policy_seen = False
+        self._last_z_l: tuple[float, ...] | None = None
 
     # -- phase changes
     def _start_grinding(self, t: float, leader: Arm, follower: Arm) -> list[Event]:
@@ -223,10 +224,18 @@ class SegmentRun:
         return {"id": self.id, "ok": self.reason in OK_REASONS, "reason": self.reason, "figures": figures}
 
     # -- the step
-    def step(self, t: float, dt: float, inp: Inputs, policy: PolicyView | None = None) -> StepResult:
+    def step(self, t: float, dt: float, inp: Inputs, policy: PolicyView | None = None,
+             stop: tuple[str, str] | None = None) -> StepResult:
+        """One cycle. ``stop``: (reason, detail) of a safety stop found this
+        cycle (e-stop, arm fault, force limit); the sample that caused it is
+        still counted in the figures."""
         f, l = inp.follower, inp.leader
         events: list[Event] = []
         c_con = contact_offset_mm(f.pose)
+        if stop is not None:
+            if self.phase == "grind" and self.reason is None:
+                self.figures.add(t, self._last_z_l or l.z(), f, c_con)
+            events += self.end(t, stop[0], l, f, stop[1])
         if self.reason is None and t - self.t0 > self.timeout_s:
             events += self.end(t, "timeout", l, f, f"{self.timeout_s} s")
         if self.phase == "approach" and self.mode.done:
@@ -238,6 +247,7 @@ class SegmentRun:
                 cmds = self.mode.update(t, dt, inp)
             else:
                 cmds = self.mode.update(t, dt, Inputs(l, f, None))
+            self._last_z_l = cmds.z_l
             if self.figures.add(t, cmds.z_l, f, c_con):
                 events.append(Event("contact", f"c_con={c_con:.3f} mm"))
             if self.termination.update(c_con):
@@ -319,9 +329,12 @@ class MoveRun:
             self.mode = modes.Hold(self.g, leader, follower)
         return [Event(reason, detail)]
 
-    def step(self, t: float, dt: float, inp: Inputs, policy: PolicyView | None = None) -> StepResult:
+    def step(self, t: float, dt: float, inp: Inputs, policy: PolicyView | None = None,
+             stop: tuple[str, str] | None = None) -> StepResult:
         events: list[Event] = []
         l, f = inp.leader, inp.follower
+        if stop is not None:
+            events += self.end(t, stop[0], l, f, stop[1])
         if self.reason is None and t - self.t0 > self.timeout_s:
             events += self.end(t, "timeout", l, f, f"{self.timeout_s} s")
         cmds = self.mode.update(t, dt, inp)

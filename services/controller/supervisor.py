@@ -58,6 +58,7 @@ class Supervisor:
         self.segments_done = 0
         self.moves_done = 0
         self.last_reason = ""
+        self._replacing = False
 
     # -- inputs from the outside world
     def estop(self, reason: str) -> list[Event]:
@@ -120,19 +121,18 @@ class Supervisor:
             inp = Inputs(leader, follower, None)
             cmds = (self.guard.brake(leader, follower) if self.estopped else self.idle.update(t, dt, inp))
             checked, problem = self.guard.check(cmds, leader, follower)
-            if problem:
-                events.append(Event("command_replaced", problem))
+            self._note_replacement(problem, events)
             return Cycle(checked, events, None, None, "estop" if self.estopped else "idle", None,
                          contact_offset_mm(follower.pose), None, problem)
 
         # safety first: e-stop, arm faults, force limit
+        stop = None
         if self.estopped:
-            events += job.end(t, "estop", leader, follower, self.estop_reason)
-        if leader.stopped or follower.stopped:
-            which = "follower" if follower.stopped else "leader"
-            events += job.end(t, "fault", leader, follower, f"{which} reports a protective stop")
-        if force_over_limit(follower, job.ft_limit):
-            events += job.end(t, "force_limit", leader, follower, f"|F_T| = {abs(follower.f[1]):.2f} N > {job.ft_limit} N")
+            stop = ("estop", self.estop_reason)
+        elif leader.stopped or follower.stopped:
+            stop = ("fault", f"{'follower' if follower.stopped else 'leader'} reports a protective stop")
+        elif force_over_limit(follower, job.ft_limit):
+            stop = ("force_limit", f"|F_T| = {abs(follower.f[1]):.2f} N > {job.ft_limit} N")
 
         policy = None
         setpoint = None
@@ -144,11 +144,10 @@ class Supervisor:
                 waited_out = waited_out or wall_now - self._policy_phase_wall > self.no_policy_wait_s
             policy = PolicyView(fresh=fresh, alive=self.lcfa_alive, waited_out=waited_out)
             setpoint = self.setpoint if fresh else None
-        result: StepResult = job.step(t, dt, Inputs(leader, follower, setpoint), policy)
+        result: StepResult = job.step(t, dt, Inputs(leader, follower, setpoint), policy, stop)
         events += result.events
         checked, problem = self.guard.check(result.commands, leader, follower)
-        if problem:
-            events.append(Event("command_replaced", problem))
+        self._note_replacement(problem, events)
         kind, segment = self.job_kind, getattr(job, "id", None)
         reply = result.reply
         if reply is not None:
@@ -161,6 +160,12 @@ class Supervisor:
             self.idle = None
         return Cycle(checked, events, reply, kind if reply is not None else None, checked.mode, segment,
                      result.c_con_mm, result.err_mm, problem)
+
+    def _note_replacement(self, problem: str | None, events: list[Event]) -> None:
+        """One event when commands start being replaced (all are counted)."""
+        if problem and not self._replacing:
+            events.append(Event("command_replaced", problem))
+        self._replacing = problem is not None
 
     def abort(self, reason: str, t: float, leader: Arm, follower: Arm, detail: str = "") -> list[Event]:
         """End the running job from outside (peer lost); its reply comes on a later step."""
