@@ -22,6 +22,7 @@ import json
 import math
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -212,6 +213,8 @@ def publish_main(argv: list[str]) -> int:
     ticks = int(round(args.duration / TICK_S))
     tick_wall = TICK_S / args.scale if args.scale > 0 else 0.0
     log_fh = open(args.log, "wb") if args.log else None
+    stop = []   # SIGTERM ends the run cleanly: the log is complete up to the last sample sent
+    signal.signal(signal.SIGTERM, lambda *_: stop.append(True))
     with zenoh.open(publisher_config(args.connect)) as session:
         pub = Publisher(session, args.cell)
         if not pub.wait_matched(20.0):
@@ -222,6 +225,8 @@ def publish_main(argv: list[str]) -> int:
         k = 0
         gen = schedule(traffic, ticks) if not args.forever else ((i, traffic.tick(i)) for i in range(10 ** 12))
         for k, msgs in gen:
+            if stop:
+                break
             if tick_wall:
                 delay = t0 + k * tick_wall - time.perf_counter()
                 if delay > 0.0005:
