@@ -5,14 +5,15 @@
 #
 # HOST is a folder of deploy/hosts/ (arms, gpu, ops, single); its `services`
 # file lists what runs there. The script
-#   1. renders deploy/systemd/* (@PREFIX@, @ETC@, @USER@, @GROUP@, @CONTROLLER_CPUS@)
+#   1. creates the service user if missing (a system account without a login),
+#   2. renders deploy/systemd/* (@PREFIX@, @ETC@, @USER@, @GROUP@, @CONTROLLER_CPUS@)
 #      into the unit folder,
-#   2. copies the host's host.env, <service>.env and settings.toml into ETC,
+#   3. copies the host's host.env, <service>.env and settings.toml into ETC,
 #      keeping files already there (your edits win; it says when they differ),
-#   3. with --certs DIR (deploy/make-certs.sh output): copies ca.pem and this
-#      host's identities into ETC/certs, keys readable by GROUP only,
-#   4. creates the system user if missing, reloads systemd and enables
-#      decompgrind.target plus decompgrind@<service> for each service (--start: starts them).
+#   4. with --certs DIR (deploy/make-certs.sh output): copies ca.pem and this
+#      host's identities into ETC/certs, keys readable by the service group only,
+#   5. reloads systemd and enables decompgrind.target plus decompgrind@<service>
+#      for each service (--start: starts them).
 # Re-running it is safe.
 #
 # Options:

@@ -5,6 +5,7 @@ checkout's .venv/bin/decompgrind, so verify also checks that it exists."""
 from __future__ import annotations
 
 import configparser
+import os
 import shutil
 import subprocess
 from pathlib import Path
@@ -104,6 +105,39 @@ def test_controller_runs_realtime(units, tmp_path):
     chosen = render(tmp_path / "u", "arms", "--controller-cpus", "0")
     assert read_unit(chosen / "decompgrind@controller.service.d/realtime.conf")["Service"]["CPUAffinity"] == "0"
     assert verify(instance(chosen, "controller")) == ""
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="the install path runs as root")
+def test_install_path_into_temporary_folders(tmp_path):
+    """The root path of install-systemd.sh into temporary folders. There is no
+    systemd manager here (no PID 1), so `systemctl` on PATH is a stand-in that
+    records its arguments; everything else is the real script."""
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    calls = tmp_path / "systemctl.calls"
+    (bin_dir / "systemctl").write_text(f'#!/bin/sh\necho "$@" >> {calls}\n')
+    (bin_dir / "systemctl").chmod(0o755)
+    certs = tmp_path / "certs"
+    subprocess.run(["bash", str(REPO / "deploy/make-certs.sh"), str(certs)], check=True, capture_output=True, timeout=60)
+    etc, unit_dir = tmp_path / "etc", tmp_path / "units"
+    cmd = ["bash", str(INSTALL), "gpu", "--prefix", str(REPO), "--etc", str(etc), "--unit-dir", str(unit_dir),
+           "--user", "root", "--certs", str(certs)]
+    env = {**os.environ, "PATH": f"{bin_dir}:{os.environ['PATH']}"}
+    first = subprocess.run(cmd, capture_output=True, text=True, timeout=60, env=env)
+    assert first.returncode == 0, first.stderr
+    assert sorted(p.name for p in etc.iterdir()) == ["certs", "host.env", "settings.toml"]
+    assert "@ETC@" not in (etc / "host.env").read_text() and str(etc / "certs") in (etc / "host.env").read_text()
+    # only this host's identities, keys closed to others
+    assert sorted(p.name for p in (etc / "certs").iterdir()) == ["ca.pem", "gcsp.key", "gcsp.pem", "lcfa.key", "lcfa.pem"]
+    assert (etc / "certs/lcfa.key").stat().st_mode & 0o007 == 0
+    assert calls.read_text().splitlines() == [
+        "daemon-reload", "enable decompgrind.target decompgrind@lcfa.service decompgrind@gcsp.service"]
+    assert verify(unit_dir / "decompgrind@lcfa.service") == ""
+    # a second run keeps a local edit and says so
+    (etc / "host.env").write_text((etc / "host.env").read_text() + "DECOMPGRIND_LOG__LEVEL=debug\n")
+    second = subprocess.run(cmd, capture_output=True, text=True, timeout=60, env=env)
+    assert second.returncode == 0 and "kept" in second.stderr and "host.env" in second.stderr
+    assert "DECOMPGRIND_LOG__LEVEL=debug" in (etc / "host.env").read_text()
 
 
 def test_install_refuses_unknown_host(tmp_path):
