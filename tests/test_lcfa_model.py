@@ -64,9 +64,9 @@ def test_checkpoint_round_trip_keeps_metadata(tmp_path):
     assert ck.arch == Architecture(hidden=16, layers=2)
     assert ck.recordings[0]["sha256"] == "0" * 64 and ck.settings == {"decimation": 50}
     assert ck.git_commit and ck.git_commit != ""
-    lo, hi = ck.clip_range(0.1)
-    np.testing.assert_allclose(lo, -1.2)
-    np.testing.assert_allclose(hi, 1.2)
+    lo, hi = ck.clip_range(0.1)   # the range was [-1, 1]: 2 wide, widened by the floor span where wider
+    np.testing.assert_allclose(lo, -1 - 0.1 * np.maximum(2.0, model.CLIP_SPAN))
+    np.testing.assert_allclose(hi, 1 + 0.1 * np.maximum(2.0, model.CLIP_SPAN))
 
 
 def test_corrupt_checkpoint_fails_clearly(tmp_path):

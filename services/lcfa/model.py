@@ -41,6 +41,9 @@ FORMAT = "decompgrind-lcfa"
 FORMAT_VERSION = 1
 KIND = "lstm"
 STATE_SIZE = 6
+# the smallest span the clip range is widened from, per number of z_l:
+# 10 mm, 10 mm, 20 mm/s, 20 mm/s, 10 N, 10 N (typical scales at the belt)
+CLIP_SPAN = np.array([0.01, 0.01, 0.02, 0.02, 10.0, 10.0])
 REQUIRED_KEYS = ("format", "format_version", "model_id", "architecture", "state_dict", "normalization",
                  "output_range", "settings", "git_commit", "recordings")
 
@@ -217,8 +220,9 @@ class Checkpoint:
     training: dict               # losses, epochs, baselines
 
     def clip_range(self, margin: float) -> tuple[np.ndarray, np.ndarray]:
-        """The training range widened by ``margin`` of its width on each side."""
-        width = np.maximum(self.output_hi - self.output_lo, 1e-6)
+        """The training range widened on each side by ``margin`` of its width,
+        or of CLIP_SPAN where the data barely varied (a held axis)."""
+        width = np.maximum(self.output_hi - self.output_lo, CLIP_SPAN)
         return self.output_lo - margin * width, self.output_hi + margin * width
 
 

@@ -20,5 +20,6 @@ DEFAULTS = {
         "phases": 10,          # decimation phases used as extra training sequences (1 = only seq % 50 == 0)
         "grad_clip": 1.0,
         "seed": 0,
+        "threads": 0,          # torch threads for training (0: torch's default); small models train faster on 1
     },
 }

@@ -1,0 +1,95 @@
+"""The served policy as pure logic: follower states in, safe setpoints out.
+
+:class:`Policy` is what the lcfa service runs for every follower state; it
+does no I/O, so tests drive it directly with recorded or synthetic streams.
+For each state it
+
+1. feeds the :class:`Decimator` (policy step at ``seq % decimation == 0``,
+   recurrent state reset after a gap: a pure function of the stream);
+2. at a policy step, advances the engine by ONE LSTM time step;
+3. never lets out a non-finite setpoint (suppressed and counted, and the
+   recurrent state reset: it is poisoned) and clips the rest to the training
+   data's range widened by ``clip_margin`` (counted).
+"""
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from .model import Checkpoint, load_checkpoint
+from .step import make_step, resolve_device
+from .stream import Decimator
+
+
+@dataclass(frozen=True)
+class Output:
+    seq: int                 # the state's seq this setpoint answers
+    z_l_hat: np.ndarray      # (6,), finite, within the clip range
+    compute_s: float         # wall time of the step (not cell time)
+    fresh: bool              # the recurrent state was reset before this step
+
+
+class Policy:
+    def __init__(self, ckpt: Checkpoint, device: str = "auto", decimation: int = 50, clip_margin: float = 0.1):
+        trained = ckpt.settings.get("decimation")
+        if trained is not None and trained != decimation:
+            raise ValueError(f"{ckpt.path}: trained at decimation {trained}, served at {decimation}: "
+                             "the policy would run at the wrong rate")
+        if not (math.isfinite(clip_margin) and clip_margin >= 0):
+            raise ValueError(f"clip_margin must be a finite number >= 0, got {clip_margin}")
+        self.ckpt = ckpt
+        self.model_id = ckpt.model_id
+        self.device = resolve_device(device)
+        self.engine = make_step(ckpt.net, ckpt.norm, self.device)
+        self.decimator = Decimator(decimation)
+        self.lo, self.hi = ckpt.clip_range(clip_margin)
+        self.steps = 0
+        self.resets = 0
+        self.clipped = 0
+        self.suppressed = 0
+        self._times: deque[float] = deque(maxlen=2000)
+
+    @classmethod
+    def load(cls, path: str, device: str = "auto", decimation: int = 50, clip_margin: float = 0.1) -> "Policy":
+        return cls(load_checkpoint(path), device, decimation, clip_margin)
+
+    def reset(self) -> None:
+        self.decimator.reset()
+        self.engine.reset()
+
+    def push(self, seq: int, z: np.ndarray) -> Output | None:
+        """One follower state (validated, finite); a setpoint at policy steps."""
+        step = self.decimator.push(seq, z)
+        if step is None:
+            return None
+        if step.fresh:
+            self.engine.reset()
+            self.resets += 1
+        started = time.perf_counter()
+        z_l = self.engine.step(step.z)
+        compute = time.perf_counter() - started
+        self._times.append(compute)
+        self.steps += 1
+        if not np.isfinite(z_l).all():
+            self.suppressed += 1
+            self.engine.reset()
+            self.decimator.reset()
+            return None
+        clipped = np.clip(z_l, self.lo, self.hi)
+        if not np.array_equal(clipped, z_l):
+            self.clipped += 1
+        return Output(step.seq, clipped, compute, step.fresh)
+
+    def stats(self) -> dict:
+        times = np.array(self._times) * 1e3 if self._times else None
+        return {
+            "model": self.model_id, "device": self.device, "decimation": self.decimator.decimation,
+            "steps": self.steps, "resets": self.resets, "clipped": self.clipped, "suppressed": self.suppressed,
+            "step_ms": None if times is None else {"median": float(np.median(times)),
+                                                   "p99": float(np.percentile(times, 99)),
+                                                   "max": float(times.max())},
+        }

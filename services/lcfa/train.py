@@ -1,0 +1,282 @@
+"""`decompgrind train`: fit the LCFA policy to demonstrations (window_imitation).
+
+Least squares on the next leader state, each of its 6 numbers in units of
+its spread in the training data. The policy is stateful (one LSTM step per
+20 Hz tick), so training runs each sequence from its start with the state
+carried across windows of n steps and the gradient truncated at window
+boundaries (truncated back-propagation through time): the n-step window of
+(window_imitation) is what the gradient sees, the state is what the served
+policy carries. Early stopping on the validation loss (held-out episodes);
+the best epoch's weights are saved.
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Callable
+
+import numpy as np
+import torch
+
+from decompgrind.shared import settings as settings_mod
+
+from .dataset import Dataset, DatasetError, Sequence, build_dataset, expand
+from .model import Architecture, LCFANet, Normalization, predict_zl, save_checkpoint
+from .step import resolve_device
+from .stream import MIRROR
+
+
+@dataclass
+class TrainConfig:
+    window: int = 20
+    epochs: int = 300
+    lr: float = 1e-3
+    batch: int = 16
+    patience: int = 30
+    grad_clip: float = 1.0
+    seed: int = 0
+    device: str = "auto"
+
+
+@dataclass
+class TrainResult:
+    net: LCFANet
+    best_epoch: int
+    epochs_run: int
+    val_loss: float
+    train_loss: float
+    baselines: dict[str, float]
+    stopped_early: bool
+    seconds: float
+    history: list[dict] = field(default_factory=list)
+    val_rmse: list[float] = field(default_factory=list)   # per number of z_l, physical units
+
+
+class Padded:
+    """Sequences padded into (B, T, 6) tensors with a mask of valid targets."""
+
+    def __init__(self, seqs: list[Sequence], norm: Normalization, residual: bool, device: torch.device):
+        t_max = max(len(s.inputs) for s in seqs)
+        n = len(seqs)
+        z_f = np.zeros((n, t_max, 6))
+        z_l = np.zeros((n, t_max, 6))
+        mask = np.zeros((n, t_max), dtype=bool)
+        for k, s in enumerate(seqs):
+            t = len(s.inputs)
+            z_f[k, :t] = s.inputs
+            ok = np.isfinite(s.targets).all(axis=1)
+            z_l[k, :t][ok] = s.targets[ok]
+            mask[k, :t] = ok
+        as_t = lambda a: torch.as_tensor(a, dtype=torch.float32, device=device)  # noqa: E731
+        self.x = as_t((z_f - norm.in_mean) / norm.in_std)
+        self.z_f = as_t(z_f)
+        self.z_l = as_t(z_l)
+        self.mask = torch.as_tensor(mask, device=device)
+        self.n, self.t_max = n, t_max
+
+
+class Loss:
+    """Mean over valid steps of sum_i ((z_l_hat_i - z_l_i) / zl_std_i)^2 / 6."""
+
+    def __init__(self, norm: Normalization, residual: bool, device: torch.device):
+        self.norm, self.residual = norm, residual
+        self.inv = torch.as_tensor(1.0 / norm.zl_std, dtype=torch.float32, device=device)
+
+    def sums(self, net_out, z_f, z_l, mask) -> tuple[torch.Tensor, int]:
+        pred = predict_zl(net_out, z_f, self.norm, self.residual)
+        err = ((pred - z_l) * self.inv) ** 2
+        err = err.mean(-1) * mask
+        return err.sum(), int(mask.sum())
+
+
+def evaluate(net: LCFANet, data: Padded, loss: Loss) -> float:
+    net.eval()
+    with torch.no_grad():
+        out, _ = net(data.x)
+        total, count = loss.sums(out, data.z_f, data.z_l, data.mask)
+    return float(total) / max(count, 1)
+
+
+def baseline_losses(ds: Dataset, seqs: list[Sequence]) -> dict[str, float]:
+    """Trivial predictors in the loss's units: the training mean of z_l, and
+    the bilateral mirror of the current follower state (z_l = MIRROR z_f)."""
+    z_f = np.concatenate([s.inputs for s in seqs])
+    z_l = np.concatenate([s.targets for s in seqs])
+    ok = np.isfinite(z_l).all(axis=1)
+    z_f, z_l = z_f[ok], z_l[ok]
+    train_mean = np.concatenate([s.targets for s in ds.train])
+    train_mean = train_mean[np.isfinite(train_mean).all(axis=1)].mean(0)
+    score = lambda pred: float((((pred - z_l) / ds.norm.zl_std) ** 2).mean())  # noqa: E731
+    return {"mean": score(np.broadcast_to(train_mean, z_l.shape)), "mirror": score(MIRROR * z_f)}
+
+
+def train_policy(ds: Dataset, arch: Architecture, cfg: TrainConfig,
+                 progress: Callable[[dict], None] | None = None) -> TrainResult:
+    device = torch.device(resolve_device(cfg.device))
+    # oneDNN's per-call set-up costs more than a small LSTM's arithmetic on CPU
+    # (5x slower at 32 units, faster at 512): use it only where it pays
+    onednn = torch.backends.mkldnn.enabled
+    torch.backends.mkldnn.enabled = onednn and (device.type != "cpu" or arch.hidden >= 256)
+    try:
+        return _train(ds, arch, cfg, device, progress)
+    finally:
+        torch.backends.mkldnn.enabled = onednn
+
+
+def _train(ds: Dataset, arch: Architecture, cfg: TrainConfig, device: torch.device,
+           progress: Callable[[dict], None] | None) -> TrainResult:
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    net = LCFANet(arch).to(device)
+    loss = Loss(ds.norm, arch.residual, device)
+    train = Padded(ds.train, ds.norm, arch.residual, device)
+    val_seqs = ds.val or ds.train   # one episode only: no held-out data, say so in the result
+    val = Padded(val_seqs, ds.norm, arch.residual, device)
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+    best = (math.inf, 0, copy.deepcopy(net.state_dict()))
+    history = []
+    started = time.monotonic()
+    stale = 0
+    epoch = 0
+    for epoch in range(1, cfg.epochs + 1):
+        net.train()
+        total, count = 0.0, 0
+        for batch in np.array_split(rng.permutation(train.n), math.ceil(train.n / cfg.batch)):
+            idx = torch.as_tensor(batch, device=device)
+            x, z_f, z_l, mask = train.x[idx], train.z_f[idx], train.z_l[idx], train.mask[idx]
+            state = None
+            for t0 in range(0, train.t_max, cfg.window):
+                sl = slice(t0, t0 + cfg.window)
+                if not bool(mask[:, sl].any()):
+                    continue
+                out, state = net(x[:, sl], state)
+                err, n = loss.sums(out, z_f[:, sl], z_l[:, sl], mask[:, sl])
+                opt.zero_grad(set_to_none=True)
+                (err / max(n, 1)).backward()
+                torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
+                opt.step()
+                state = tuple(s.detach() for s in state)   # truncate the gradient at the window
+                total += float(err.detach())
+                count += n
+        train_loss = total / max(count, 1)
+        val_loss = evaluate(net, val, loss)
+        if val_loss < best[0]:
+            best = (val_loss, epoch, copy.deepcopy(net.state_dict()))
+            stale = 0
+        else:
+            stale += 1
+        row = {"epoch": epoch, "epochs": cfg.epochs, "train_loss": train_loss, "val_loss": val_loss,
+               "best_val_loss": best[0], "best_epoch": best[1], "elapsed_s": time.monotonic() - started}
+        history.append(row)
+        if progress:
+            progress(row)
+        if stale >= cfg.patience:
+            break
+    net.load_state_dict(best[2])
+    net.eval()
+    rmse = _val_rmse(net, val, ds.norm, arch.residual)
+    return TrainResult(net=net.cpu(), best_epoch=best[1], epochs_run=epoch, val_loss=best[0],
+                       train_loss=history[best[1] - 1]["train_loss"] if best[1] else math.nan,
+                       baselines=baseline_losses(ds, val_seqs), stopped_early=epoch < cfg.epochs,
+                       seconds=time.monotonic() - started, history=history, val_rmse=rmse)
+
+
+def _val_rmse(net: LCFANet, data: Padded, norm: Normalization, residual: bool) -> list[float]:
+    with torch.no_grad():
+        out, _ = net(data.x)
+        pred = predict_zl(out, data.z_f, norm, residual)
+        err = (pred - data.z_l)[data.mask]
+    return [float(v) for v in torch.sqrt((err ** 2).mean(0)).cpu()]
+
+
+# --- command line ------------------------------------------------------------
+
+def _progress_printer(stream=sys.stderr) -> Callable[[dict], None]:
+    def show(row: dict) -> None:
+        print(f"epoch {row['epoch']:4d}/{row['epochs']}  train {row['train_loss']:.5f}  val {row['val_loss']:.5f}"
+              f"  best {row['best_val_loss']:.5f} @ {row['best_epoch']}  {row['elapsed_s']:6.1f} s",
+              file=stream, flush=True)
+    return show
+
+
+def main(argv: list[str]) -> int:
+    from decompgrind.services.cli import add_settings_args, settings_overrides
+    parser = argparse.ArgumentParser(prog="decompgrind train", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--recordings", action="append", required=True, metavar="GLOB",
+                        help="MCAP files (glob, or a directory); repeatable")
+    parser.add_argument("--out", required=True, metavar="MODEL", help="checkpoint to write (.pt)")
+    parser.add_argument("--epochs", type=int, help="maximum epochs")
+    parser.add_argument("--hidden", type=int, help="LSTM units per layer (paper: 512)")
+    parser.add_argument("--layers", type=int, help="LSTM layers (paper: 4)")
+    parser.add_argument("--window", type=int, help="n: policy steps per truncated back-propagation window")
+    parser.add_argument("--phases", type=int, help="decimation phases used as training sequences")
+    parser.add_argument("--lr", type=float)
+    parser.add_argument("--patience", type=int, help="early stopping: epochs without improvement")
+    parser.add_argument("--device", help="auto | cpu | cuda")
+    parser.add_argument("--seed", type=int)
+    parser.add_argument("--threads", type=int, help="torch threads (0: torch's default)")
+    parser.add_argument("--no-residual", action="store_true", help="predict z_l directly (no bilateral skip)")
+    parser.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    parser.add_argument("--quiet", action="store_true", help="no per-epoch progress")
+    add_settings_args(parser)
+    args = parser.parse_args(argv)
+    try:
+        cfg = settings_mod.load("lcfa", args.config, settings_overrides(args))
+    except settings_mod.SettingsError as exc:
+        print(f"decompgrind train: {exc}", file=sys.stderr)
+        return 2
+    lc = cfg["lcfa"]
+    tc = lc["train"]
+    pick = lambda value, default: default if value is None else value  # noqa: E731
+    arch = Architecture(hidden=pick(args.hidden, lc["hidden"]), layers=pick(args.layers, lc["layers"]),
+                        residual=not args.no_residual)
+    tcfg = TrainConfig(window=pick(args.window, lc["window"]), epochs=pick(args.epochs, tc["epochs"]),
+                       lr=pick(args.lr, tc["lr"]), batch=tc["batch"], patience=pick(args.patience, tc["patience"]),
+                       grad_clip=tc["grad_clip"], seed=pick(args.seed, tc["seed"]),
+                       device=pick(args.device, lc["device"]))
+    threads = pick(args.threads, tc["threads"])
+    if threads > 0:
+        torch.set_num_threads(threads)
+    try:
+        arch.check()
+        if tcfg.window < 1 or tcfg.epochs < 1:
+            raise ValueError("--window and --epochs must be at least 1")
+        paths = expand(args.recordings)
+        ds = build_dataset(paths, decimation=lc["decimation"], phases=pick(args.phases, tc["phases"]),
+                           val_fraction=tc["val_fraction"], seed=tcfg.seed, residual=arch.residual,
+                           cell=args.cell)
+    except (DatasetError, ValueError) as exc:
+        print(f"decompgrind train: {exc}", file=sys.stderr)
+        return 2
+    info = ds.summary()
+    if not args.quiet:
+        print(f"training {arch.describe()} on {info['train_steps']} steps ({info['train_episodes']} episodes, "
+              f"{info['train_sequences']} sequences); validating on {info['val_steps']} steps "
+              f"({info['val_episodes']} episodes); device {resolve_device(tcfg.device)}", file=sys.stderr)
+        if not ds.val:
+            print("warning: a single episode: the validation loss is measured on the training data",
+                  file=sys.stderr)
+    result = train_policy(ds, arch, tcfg, None if args.quiet else _progress_printer())
+    training = {"val_loss": result.val_loss, "train_loss": result.train_loss, "best_epoch": result.best_epoch,
+                "epochs_run": result.epochs_run, "stopped_early": result.stopped_early, "seconds": result.seconds,
+                "baseline_mean_loss": result.baselines["mean"], "baseline_mirror_loss": result.baselines["mirror"],
+                "val_rmse": result.val_rmse, "held_out": bool(ds.val), **info}
+    settings_used = {"decimation": lc["decimation"], "window": tcfg.window, "train": asdict(tcfg),
+                     "phases": pick(args.phases, tc["phases"]), "val_fraction": tc["val_fraction"]}
+    model_id = save_checkpoint(args.out, result.net, ds.norm, ds.output_lo, ds.output_hi, settings_used,
+                               ds.recordings, training)
+    out = {"model_id": model_id, "out": str(args.out), "architecture": asdict(arch), **training,
+           "val_vs_mean": result.baselines["mean"] / max(result.val_loss, 1e-12),
+           "val_vs_mirror": result.baselines["mirror"] / max(result.val_loss, 1e-12)}
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(f"saved {args.out} ({model_id}): val loss {result.val_loss:.5f} at epoch {result.best_epoch} "
+              f"({out['val_vs_mean']:.0f}x below the mean predictor's {result.baselines['mean']:.4f}, "
+              f"{out['val_vs_mirror']:.1f}x below the bilateral mirror's {result.baselines['mirror']:.4f})")
+    return 0

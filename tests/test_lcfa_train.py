@@ -1,0 +1,86 @@
+"""LCFA training on demonstrator-like recordings: the policy learns what a
+trivial predictor cannot, and the checkpoint carries what it was made from."""
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+
+import numpy as np
+import pytest
+
+from decompgrind.services.lcfa import model, train
+from decompgrind.services.lcfa.dataset import build_dataset, read_recording
+from decompgrind.services.lcfa.policy import Policy
+
+from test_lcfa_dataset import write_demonstrations
+
+
+@pytest.fixture(scope="module")
+def recordings(tmp_path_factory):
+    return write_demonstrations(tmp_path_factory.mktemp("demos"), per_workpiece=3, duration_s=6.0)
+
+
+@pytest.fixture(scope="module")
+def trained(recordings, tmp_path_factory):
+    """`decompgrind train` on the recordings: a small model, CPU."""
+    out = tmp_path_factory.mktemp("model") / "lcfa.pt"
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        code = train.main(["--recordings", str(recordings[0].parent / "*.mcap"), "--out", str(out),
+                           "--hidden", "32", "--layers", "2", "--window", "10", "--epochs", "60",
+                           "--phases", "5", "--patience", "20", "--device", "cpu", "--threads", "1", "--json", "--quiet",
+                           "--set", "lcfa.train.lr=0.003"])
+    assert code == 0
+    return out, json.loads(buf.getvalue())
+
+
+def test_validation_loss_far_below_trivial_predictors(trained):
+    _path, result = trained
+    # loss units: squared error of each z_l number over its spread, averaged. The mean
+    # predictor scores ~1 by construction; the bilateral mirror (z_l = z_f with forces
+    # negated) knows the contact but not the person's delayed reaction to F_T.
+    assert result["held_out"] and result["val_episodes"] == 1
+    assert result["val_loss"] < result["baseline_mean_loss"] / 20, result
+    assert result["val_loss"] < result["baseline_mirror_loss"] / 3, result
+    # the number that matters for the controller: the normal force on the leader (f0), in N
+    assert result["val_rmse"][4] < 0.5, result
+
+
+def test_checkpoint_names_its_recordings_commit_and_settings(trained, recordings):
+    path, result = trained
+    ck = model.load_checkpoint(path)
+    assert ck.model_id == result["model_id"]
+    assert sorted(r["sha256"] for r in ck.recordings) == sorted(model.sha256_file(p) for p in recordings)
+    assert ck.settings["window"] == 10 and ck.settings["decimation"] == 50
+    assert ck.git_commit == model.git_commit() or ck.git_commit.startswith(model.git_commit().split("-")[0])
+    assert ck.training["best_epoch"] >= 1 and ck.training["val_loss"] == pytest.approx(result["val_loss"])
+
+
+def test_served_policy_reproduces_the_trained_network(trained, recordings):
+    """Stepping the fused policy tick by tick over a validation sequence gives
+    the loss the trainer measured on the whole sequence at once."""
+    path, result = trained
+    ck = model.load_checkpoint(path)
+    ds = build_dataset(recordings, decimation=50, phases=1, val_fraction=0.2, seed=0)
+    ep = ds.val_episodes[0].split("#")[1]
+    seq = next(s for s in ds.val if s.episode == ep)
+    policy = Policy(ck, device="cpu", decimation=50, clip_margin=10.0)   # wide: nothing clipped
+    rec = next(e for r in recordings for e in read_recording(r).episodes if e.episode_id == ep)
+    outs = [policy.push(int(s), z) for s, z in zip(rec.follower_seq, rec.follower_z)]
+    pred = np.array([o.z_l_hat for o in outs if o is not None])
+    assert len(pred) == len(seq.inputs) and policy.resets == 1 and policy.clipped == 0
+    ok = np.isfinite(seq.targets).all(axis=1)
+    loss = float((((pred[ok] - seq.targets[ok]) / ck.norm.zl_std) ** 2).mean())
+    assert loss == pytest.approx(result["val_loss"], rel=1e-3)
+
+
+def test_train_refuses_recordings_without_leader_clearly(tmp_path, capsys):
+    from test_lcfa_dataset import demonstration, write_recording
+    write_recording(tmp_path / "no-leader.mcap", [{**demonstration(0, 0.5, 1.0), "id": "a"}], leader=False)
+    code = train.main(["--recordings", str(tmp_path / "*.mcap"), "--out", str(tmp_path / "m.pt"), "--quiet"])
+    assert code == 2
+    assert "no-leader.mcap: no leader states" in capsys.readouterr().err
+    assert not (tmp_path / "m.pt").exists()
+    assert train.main(["--recordings", str(tmp_path / "nothing-*.mcap"), "--out", str(tmp_path / "m.pt")]) == 2
+    assert "no recordings match" in capsys.readouterr().err
