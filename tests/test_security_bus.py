@@ -359,6 +359,66 @@ def test_rogue_cannot_fake_liveliness(party, certs, tls_router):
     assert seen == {f"grind/{CELL}/alive/router", K["alive/controller"]}, seen
 
 
+def arms_service(name: str, certs: Path, endpoint: str, log: Path) -> subprocess.Popen:
+    """`decompgrind run NAME` as the arms host runs it: a TLS peer enforcing the router's ACL."""
+    from conftest import BIN
+    with open(log, "wb") as fh:
+        return subprocess.Popen(
+            [str(BIN), "run", name, "--set", f'zenoh.config="{ZFILE["peer"]}"', "--set", f'zenoh.connect=["{endpoint}"]',
+             "--set", f'zenoh.certificates="{certs}"', "--set", f'zenoh.access_control="{ZFILE["router"]}"'],
+            stdout=fh, stderr=subprocess.STDOUT, cwd=REPO, start_new_session=True)
+
+
+def test_real_arms_services_take_commands_from_the_controller_only(party, certs, tls_router, tmp_path):
+    """simhw and the controller themselves, under mutual TLS: the controller's
+    commands reach simhw; what the others send on the command keys never gets
+    to simhw's decoder (it would be counted as a rejection there, as the
+    controller identity's own garbage shows)."""
+    import zenoh
+    from decompgrind.shared import runtime, settings
+    procs = [arms_service(n, certs, tls_router, tmp_path / f"{n}.log") for n in ("simhw", "controller")]
+    cfg = settings.load("recorder", env={}, overrides=[
+        f'zenoh.config="{ZFILE["client"]}"', f'zenoh.connect=["{tls_router}"]', f'zenoh.certificates="{certs}"'])
+
+    def simhw_status(s) -> dict:
+        return runtime.query(s, f"grind/{CELL}/simhw/status", {}, 10.0)
+
+    garbage = [f"--put={K['hw/follower/command']}=garbage", f"--put={K['hw/leader/command']}=garbage"]
+    try:
+        with zenoh.open(runtime.zenoh_config(cfg, "recorder")) as s:
+            for name, proc in zip(("simhw", "controller"), procs):
+                wait_alive_tls(s, name, proc, tmp_path / f"{name}.log")
+            for p in [party("rogue-peer", "rogue", "--mode", "peer", "--want-peer", *garbage),
+                      party("rogue-client", "rogue", "--mode", "client", *garbage),
+                      party("lcfa", "lcfa", "--mode", "client", *garbage)]:
+                p.finish()
+            status = simhw_status(s)
+            assert status["received"].get("hw/follower/command", 0) > 0, status   # the controller's commands
+            assert status["rejected"] == {}, status
+            party("controller-garbage", "controller", "--mode", "peer", "--acl", *garbage).finish()
+            assert simhw_status(s)["rejected"].get("hw/follower/command", 0) > 0
+    finally:
+        for proc in procs:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+                try:
+                    proc.wait(10)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait(5)
+
+
+def wait_alive_tls(session, service: str, proc: subprocess.Popen, log: Path, timeout: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if any(r.ok is not None for r in session.liveliness().get(f"grind/{CELL}/alive/{service}", timeout=1)):
+            return
+        if proc.poll() is not None:
+            break
+        time.sleep(0.2)
+    raise AssertionError(f"{service} not alive (exit {proc.poll()}):\n{log.read_text()[-3000:]}")
+
+
 def test_ca_rotation_overlaps(tmp_path):
     """docs/security.md's rotation: after --new-ca the bundle holds both CAs,
     so a host still on an old identity keeps its link once it has the new
