@@ -19,6 +19,7 @@ message dicts: ``ArmState`` in, ``ArmCommand`` out (shared/messages.py).
   (a simulated demonstrator is on the leader), ``protective_stop``.
 - ``take_events() -> [(kind, detail)]``: what happened on the arms since
   the last call (protective stops, watchdog faults), for ``ctl/event``.
+- ``wait_period() -> lateness_s``: paced backends end each cycle here.
 - ``last_arrival``: monotonic time at which the latest state arrived.
 """
 from __future__ import annotations
@@ -49,6 +50,11 @@ class ArmBackend(abc.ABC):
 
     @abc.abstractmethod
     def disconnect(self) -> None: ...
+
+    def wait_period(self) -> float:
+        """Paced backends only (feature ``paced``): end the cycle, wait for the
+        next period; returns the lateness of the cycle's work (s)."""
+        raise BackendError(f"{type(self).__name__} does not pace the loop; the service's pacer does")
 
     def wake(self) -> None:
         """Make a blocked read() return early (a request or an e-stop came)."""

@@ -37,7 +37,7 @@ from decompgrind.shared.runtime import Node, ReplyError
 from decompgrind.shared.settings import SettingsError
 
 from . import safety
-from .backend import ArmBackend, make_backend
+from .backend import ArmBackend, BackendError, make_backend
 from .modes import Arm, Setpoint
 from .supervisor import RELEASE, Cycle, Refused, Supervisor
 
@@ -182,6 +182,7 @@ class Controller:
         self.replies = {"segment": 0, "move": 0}
         self.events_published = 0
         self.pacer: realtime.Pacer | None = None
+        self._last_fault = ""
         node.subscribe("lcfa/setpoint", self.on_setpoint)
         node.subscribe("safety/estop", self.on_estop)
         node.watch("lcfa", self.on_lcfa)
@@ -347,7 +348,10 @@ class Controller:
 
     # -- loops -----------------------------------------------------------------------
     def run(self) -> None:
-        self.backend.connect()
+        try:
+            self.backend.connect()
+        except BackendError as exc:
+            raise SettingsError(f"controller.backend = {self.cfg['backend']}: {exc}") from None
         self.node.announce()
         with QueuedLogging():
             realtime.freeze_gc()
@@ -365,26 +369,52 @@ class Controller:
                 "replaced": self.sup.guard.replaced}
 
     def loop_wall(self) -> None:
-        self.pacer = pacer = realtime.Pacer(self.period)
+        paced = "paced" in self.backend.features     # the backend keeps the period (UR: waitPeriod)
+        pacer = None if paced else realtime.Pacer(self.period)
+        self.pacer = pacer
         stale_s = self.cfg["stale_state_s"]
         late = 0.0
+        misses = 0
         leader = follower = None
         while not self.node.stopping.is_set():
             start = time.perf_counter()
-            pair = self.backend.read(0.0)
-            wall_now = time.monotonic()
-            if pair is not None:
-                leader, follower = self.new_states(pair)
-            self.take_inputs(leader, follower)
-            if follower is not None:
-                if self.sup.active and wall_now - self.backend.last_arrival > stale_s:
-                    kind, reply = self.sup.abandon("peer_lost", follower.t)
-                    self.event("peer_lost", f"no arm state for {wall_now - self.backend.last_arrival:.3f} s")
-                    self._finish(kind, reply)
-                self.command(leader, follower, wall_now)
-                self.stats.add(time.perf_counter() - start, late)
-            self.stats.maybe_flush(wall_now, self.t_cell, pacer.misses, pacer.cycles, self._summary())
-            late = pacer.wait()
+            try:
+                pair = self.backend.read(0.0)
+                wall_now = time.monotonic()
+                if pair is not None:
+                    leader, follower = self.new_states(pair)
+                self.take_inputs(leader, follower)
+                if follower is not None:
+                    if self.sup.active and wall_now - self.backend.last_arrival > stale_s:
+                        kind, reply = self.sup.abandon("peer_lost", follower.t)
+                        self.event("peer_lost", f"no arm state for {wall_now - self.backend.last_arrival:.3f} s")
+                        self._finish(kind, reply)
+                    self.command(leader, follower, wall_now)
+                    self.stats.add(time.perf_counter() - start, late)
+            except BackendError as exc:
+                self.backend_fault(str(exc), follower)
+                time.sleep(0.1)      # the arms are unreachable: retry gently
+                continue
+            cycles = pacer.cycles if pacer else self.cycles
+            self.stats.maybe_flush(wall_now, self.t_cell, misses, cycles, self._summary())
+            if pacer is not None:
+                late = pacer.wait()
+                misses = pacer.misses
+            else:
+                late = self.backend.wait_period()
+                misses += late > 0
+
+    def backend_fault(self, why: str, follower: Arm | None) -> None:
+        """The backend failed: stop the arms, end the job with reason fault."""
+        self.backend.stop()
+        for kind, detail in self.backend.take_events():
+            self.event(kind, detail)
+        if self._last_fault != why:
+            log.error("arm backend: %s", why)
+            self.event("fault", why)
+        self._last_fault = why
+        kind, reply = self.sup.abandon("fault", follower.t if follower is not None else 0.0)
+        self._finish(kind, reply)
 
     def loop_lockstep(self) -> None:
         wait_s = self.cfg["lockstep_state_wait_s"]

@@ -1,0 +1,263 @@
+"""The real cell: a UR3e leader and a UR5e follower through ur-rtde.
+
+Per arm an ``RTDEReceiveInterface`` (pose, speed, TCP force, safety state)
+and an ``RTDEControlInterface`` (speedL, stops, watchdog). At connect the
+TCP and payload are set and the F/T sensor is zeroed (the arms must be at
+rest and out of contact: docs/hardware.md).
+
+The controller's command is a force-dimension input u per axis (normal X,
+tangential Z of the cell). A UR takes velocities, so each arm runs an
+admittance with virtual mass M and damping D (settings ``ur``):
+
+    M dv/dt = u + f_ext - D v,  v -> speedL
+
+the same per-axis model the simulated arms follow (m a = u + f - b v), so
+the law sees the same plant on both backends; J should equal M. The
+orientation and the width Y follow ``pose_target`` with a proportional
+gain. Frames: each robot's base is placed in the cell world by
+``<arm>_base_to_world``; states are reported and commands taken in world
+axes. The loop is paced by ``initPeriod``/``waitPeriod`` at the RTDE rate
+(500 Hz on e-series), the RTDE watchdog is kicked every cycle, and any fault
+(protective stop, emergency stop, lost connection) is reported as an event
+and answered with speedStop/servoStop.
+"""
+from __future__ import annotations
+
+import math
+import time
+from typing import Any, Callable
+
+import numpy as np
+
+from decompgrind.shared import geometry
+
+from ..backend import ArmBackend, BackendError
+
+ARMS = ("leader", "follower")
+SAFETY_OK = (1, 2)            # NORMAL, REDUCED
+SAFETY_NAMES = {1: "normal", 2: "reduced", 3: "protective stop", 4: "recovery", 5: "safeguard stop",
+                6: "system emergency stop", 7: "robot emergency stop", 8: "violation", 9: "fault",
+                10: "validate joint id", 11: "undefined", 12: "automatic mode safeguard stop",
+                13: "system three position enabling stop"}
+
+
+def _default_interfaces() -> tuple[Callable, Callable]:
+    import rtde_control
+    import rtde_receive
+    return rtde_control.RTDEControlInterface, rtde_receive.RTDEReceiveInterface
+
+
+class _Arm:
+    """One robot: its two RTDE interfaces, its frame and its admittance state."""
+
+    def __init__(self, name: str, ur: dict, control: Any, receive: Any):
+        self.name, self.c, self.r = name, control, receive
+        base = np.asarray(ur[f"{name}_base_to_world"], dtype=float)
+        self.p_bw = base[:3]
+        self.r_bw = geometry.rotvec_to_matrix(base[3:])
+        self.mass = tuple(float(v) for v in ur["virtual_mass_kg"])
+        self.damping = tuple(float(v) for v in ur["virtual_damping_ns_m"])
+        self.v_cmd = [0.0, 0.0]
+        self.faulted = False
+        self.pose_w = np.zeros(6)
+        self.f_ext = (0.0, 0.0)       # the latest external force in world [X, Z]
+
+    def state(self, t: float, seq: int, force_sign: float) -> dict:
+        r = self.r
+        pose_b = np.asarray(r.getActualTCPPose(), dtype=float)
+        speed_b = np.asarray(r.getActualTCPSpeed(), dtype=float)
+        wrench_b = np.asarray(r.getActualTCPForce(), dtype=float)
+        rot_w = self.r_bw @ geometry.rotvec_to_matrix(pose_b[3:])
+        p_w = self.r_bw @ pose_b[:3] + self.p_bw
+        v_w = self.r_bw @ speed_b[:3]
+        f_w = force_sign * (self.r_bw @ wrench_b[:3])
+        self.f_ext = (float(f_w[0]), float(f_w[2]))
+        self.pose_w = np.concatenate([p_w, geometry.matrix_to_rotvec(rot_w)])
+        return {"t": t, "seq": seq, "x": [float(p_w[0]), float(p_w[2])], "dx": [float(v_w[0]), float(v_w[2])],
+                "f": [float(f_w[0]), float(f_w[2])], "pose": [float(v) for v in self.pose_w],
+                "stopped": self.faulted}
+
+
+class UrBackend(ArmBackend):
+    features = frozenset({"paced", "publishes_state", "protective_stop"})
+
+    def __init__(self, cfg: dict, interfaces: tuple[Callable, Callable] | None = None,
+                 clock: Callable[[], float] = time.monotonic):
+        self.cfg = cfg
+        self.ur = cfg["ur"]
+        self.period = float(cfg["period_s"])
+        rate = float(self.ur["frequency_hz"])
+        if abs(rate * self.period - 1.0) > 1e-6:
+            from decompgrind.shared.settings import SettingsError
+            raise SettingsError(f"controller.period_s = {self.period} does not match ur.frequency_hz = {rate} "
+                                f"(e-series RTDE: 500 Hz, period_s = 0.002)")
+        self._interfaces = interfaces
+        self.clock = clock
+        self.arms: list[_Arm] = []
+        self.events: list[tuple[str, str]] = []
+        self.t0 = 0.0
+        self.seq = 0
+        self._period_start = None
+        self.cycles = self.misses = 0
+        self.last_arrival = 0.0
+        self.connected = False
+
+    # -- lifecycle
+    def connect(self) -> None:
+        control_cls, receive_cls = self._interfaces or _default_interfaces()
+        ur, rate = self.ur, float(self.ur["frequency_hz"])
+        try:
+            for name in ARMS:
+                host = ur[f"{name}_host"]
+                receive = receive_cls(host, rate)
+                control = control_cls(host, rate)
+                arm = _Arm(name, ur, control, receive)
+                if not control.setTcp([float(v) for v in ur[f"{name}_tcp"]]):
+                    raise BackendError(f"{name} ({host}): setTcp refused")
+                if not control.setPayload(float(ur[f"{name}_payload_kg"]), [float(v) for v in ur[f"{name}_payload_cog_m"]]):
+                    raise BackendError(f"{name} ({host}): setPayload refused")
+                if ur["zero_ft_at_start"] and not control.zeroFtSensor():
+                    raise BackendError(f"{name} ({host}): zeroFtSensor refused")
+                if not control.setWatchdog(float(ur["watchdog_hz"])):
+                    raise BackendError(f"{name} ({host}): setWatchdog refused")
+                self.arms.append(arm)
+        except BackendError:
+            self.stop()
+            raise
+        except RuntimeError as exc:        # ur_rtde raises RuntimeError when a robot cannot be reached
+            self.stop()
+            raise BackendError(f"cannot connect to the robots: {exc}") from None
+        self.t0 = self.clock()
+        self.connected = True
+
+    def disconnect(self) -> None:
+        self.stop()
+        for arm in self.arms:
+            for call in (arm.c.stopScript, arm.c.disconnect, arm.r.disconnect):
+                try:
+                    call()
+                except RuntimeError:
+                    pass
+        self.arms = []
+        self.connected = False
+
+    def stop(self) -> None:
+        """speedStop and servoStop on both arms; never raises."""
+        decel = float(self.ur["stop_decel_m_s2"])
+        for arm in self.arms:
+            arm.v_cmd = [0.0, 0.0]
+            for call in (arm.c.speedStop, arm.c.servoStop):
+                try:
+                    call(decel)
+                except RuntimeError:
+                    pass
+
+    # -- the cycle
+    def read(self, timeout: float) -> tuple[dict, dict] | None:
+        if not self.connected:
+            raise BackendError("not connected")
+        follower = self.arms[1]
+        self._period_start = follower.c.initPeriod()
+        t = self.clock() - self.t0
+        states = []
+        newly_faulted = False
+        for arm in self.arms:
+            if not (arm.r.isConnected() and arm.c.isConnected()):
+                self._fault(arm, "RTDE connection lost")
+                self.stop()
+                raise BackendError(f"{arm.name}: RTDE connection lost")
+            mode = arm.r.getSafetyMode()
+            stopped = arm.r.isProtectiveStopped() or arm.r.isEmergencyStopped() or mode not in SAFETY_OK
+            if stopped and not arm.faulted:
+                self._fault(arm, f"safety mode {mode} ({SAFETY_NAMES.get(mode, 'unknown')})")
+                newly_faulted = True
+            elif not stopped and arm.faulted:
+                arm.faulted = False
+                self.events.append(("protective_stop", f"{arm.name}: cleared, safety mode {mode}"))
+            states.append(arm.state(t, self.seq, float(self.ur["force_sign"])))
+        if newly_faulted:
+            self.stop()
+        self.last_arrival = time.monotonic()
+        self.seq += 1
+        return states[0], states[1]
+
+    def _fault(self, arm: _Arm, why: str) -> None:
+        arm.faulted = True
+        arm.v_cmd = [0.0, 0.0]
+        self.events.append(("protective_stop", f"{arm.name}: {why}"))
+
+    def _admittance(self, arm: _Arm, u, f_ext) -> tuple[list[float], list[float]]:
+        """One step of M dv/dt = u + f - D v; returns (v, u actually applied
+        after the speed limit)."""
+        vmax = float(self.ur["speed_max_m_s"])
+        dt = self.period
+        applied = []
+        for axis in (0, 1):
+            m, d = arm.mass[axis], arm.damping[axis]
+            v0 = arm.v_cmd[axis]
+            v = v0 + (u[axis] + f_ext[axis] - d * v0) * dt / m
+            v_lim = max(-vmax, min(vmax, v))
+            arm.v_cmd[axis] = v_lim
+            applied.append(u[axis] + (v_lim - v) * m / dt)
+        return arm.v_cmd[:], applied
+
+    def _twist(self, arm: _Arm, v_xz, pose_target) -> list[float]:
+        """World twist (X, Z from the admittance; Y and orientation toward the
+        target) -> the robot's base frame, for speedL."""
+        gain = float(self.ur["pose_gain"])
+        vmax = float(self.ur["speed_max_m_s"])
+        wmax = float(self.ur["turn_max_rad_s"])
+        v_y = max(-vmax, min(vmax, gain * (pose_target[1] - arm.pose_w[1])))
+        r_now = geometry.rotvec_to_matrix(arm.pose_w[3:])
+        r_err = geometry.rotvec_to_matrix(np.asarray(pose_target[3:], dtype=float)) @ r_now.T
+        w = gain * geometry.matrix_to_rotvec(r_err)
+        norm = float(np.linalg.norm(w))
+        if norm > wmax:
+            w *= wmax / norm
+        v_w = np.array([v_xz[0], v_y, v_xz[1]])
+        rt = arm.r_bw.T
+        return [float(v) for v in np.concatenate([rt @ v_w, rt @ w])]
+
+    def send(self, leader_cmd: dict, follower_cmd: dict) -> tuple[dict, dict]:
+        accel = float(self.ur["speedl_accel_m_s2"])
+        out = []
+        for arm, cmd in zip(self.arms, (leader_cmd, follower_cmd)):
+            if arm.faulted:
+                out.append({**cmd, "u": [0.0, 0.0], "dx_cmd": [0.0, 0.0], "held": True})
+                continue
+            u = cmd["u"]
+            if not all(math.isfinite(v) for v in u):
+                raise BackendError(f"{arm.name}: non-finite command reached the UR backend")
+            v, applied = self._admittance(arm, u, arm.f_ext)
+            xd = self._twist(arm, v, cmd["pose_target"])
+            if not arm.c.speedL(xd, accel, 0.0):
+                self._fault(arm, "speedL refused")
+                self.stop()
+            arm.c.kickWatchdog()
+            out.append({**cmd, "u": applied, "dx_cmd": v})
+        return out[0], out[1]
+
+    def wait_period(self) -> float:
+        """End the cycle: waitPeriod until the RTDE period is over. Returns
+        how late the cycle's work ended past its deadline (0 when on time)."""
+        follower = self.arms[1]
+        self.cycles += 1
+        start = self._period_start
+        if start is None:
+            return 0.0
+        # initPeriod's value is the steady clock at the cycle's start; the
+        # work is late when the deadline passed before waitPeriod is called
+        elapsed = follower.c.initPeriod() - start
+        late = elapsed.total_seconds() - self.period
+        if late > 0:
+            self.misses += 1
+        follower.c.waitPeriod(start)
+        return max(0.0, late)
+
+    def take_events(self) -> list[tuple[str, str]]:
+        events, self.events = self.events, []
+        return events
+
+    def status(self) -> dict:
+        return {"ur_cycles": self.cycles, "ur_misses": self.misses,
+                "faulted": [arm.name for arm in self.arms if arm.faulted]}
