@@ -29,7 +29,7 @@ import re
 import socket
 import subprocess
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Protocol
 
@@ -172,6 +172,9 @@ class Route:
     rel: str
     raw: Any                      # foxglove BaseChannel of the raw channel, or None
     transcoder: transcode.KeyTranscoder | None
+    received: int = 0
+    is_episode: bool = False
+    is_setpoint: bool = False
 
 
 @dataclass
@@ -197,7 +200,6 @@ class Counters:
     flushes: int = 0
     durable_received: int = 0    # samples whose messages were flushed to the file
     bytes_in: int = 0            # payload bytes received
-    per_key: dict[str, int] = field(default_factory=dict)
 
 
 class Recorder:
@@ -226,7 +228,7 @@ class Recorder:
         self.model_id = ""
         self.cell_ns = 0
         self._routes: dict[str, Route | None] = {}
-        self._fox_channels: dict[tuple[str, str, SchemaDef], Any] = {}
+        self._fox_channels: dict[str, Any] = {}      # topic -> channel (one schema per topic)
         self._file_index = 0
         self._file_drops_at_open = 0
         self._pending_received = 0         # samples written since the last flush
@@ -254,20 +256,17 @@ class Recorder:
                     key, message_encoding="msgpack",
                     schema=foxglove.Schema(name=schema, encoding="", data=b"") if schema else None)
             tc = transcode.KeyTranscoder(rel, schema, self.opts) if self.opts["foxglove"] else None
-            route = Route(rel, raw, tc)
+            route = Route(rel, raw, tc, is_episode=rel == "seq/episode", is_setpoint=rel == "lcfa/setpoint")
         self._routes[key] = route
         return route
 
-    def _fox_channel(self, out: Out) -> Any:
-        key = (out.topic, out.encoding, out.schema)
-        ch = self._fox_channels.get(key)
-        if ch is None:
-            ch = self.context._create_channel(out.topic, message_encoding=out.encoding, schema=foxglove.Schema(
-                name=out.schema.name, encoding=out.schema.encoding, data=out.schema.data))
-            self._fox_channels[key] = ch
+    def _new_fox_channel(self, out: Out) -> Any:
+        ch = self.context._create_channel(out.topic, message_encoding=out.encoding, schema=foxglove.Schema(
+            name=out.schema.name, encoding=out.schema.encoding, data=out.schema.data))
+        self._fox_channels[out.topic] = ch
         return ch
 
-    # -- the sample path
+    # -- the sample path (runs for every sample: kept lean)
     def handle(self, key: str, payload: bytes, recv_ns: int) -> None:
         c = self.counters
         route = self._routes[key] if key in self._routes else self._route(key)
@@ -276,45 +275,56 @@ class Recorder:
             return
         c.received += 1
         c.bytes_in += len(payload)
-        c.per_key[route.rel] = c.per_key.get(route.rel, 0) + 1
+        route.received += 1
         msg = None
-        if route.transcoder is not None or route.rel == "seq/episode":
+        if route.transcoder is not None or route.is_episode:
             try:
                 msg = codec.decode(payload)
             except BadMessage:
                 c.undecodable += 1
+        episode_end = False
         if msg is not None:
             t = msg.get("t")
-            if isinstance(t, (int, float)) and not isinstance(t, bool) and math.isfinite(t) and 0 <= t < 1e10:
+            if type(t) is float and 0.0 <= t < 1e10:       # NaN fails the comparison
                 self.cell_ns = int(t * 1e9)
-        episode_end = False
-        if msg is not None and route.rel == "seq/episode":
-            episode_end = self._episode_event(msg, recv_ns)
+            if route.is_episode:
+                episode_end = self._episode_event(msg, recv_ns)
         f = self.file if self.file is not None else self._open(recv_ns)
+        written = 0
         if route.raw is not None:
             route.raw.log(payload, recv_ns, None)
-            f.note(recv_ns)
             c.raw_written += 1
-            c.written += 1
-            self._dirty = True
+            written = 1
         if msg is not None and route.transcoder is not None:
             try:
                 outs = route.transcoder(msg, self.cell_ns)
-                if route.rel == "lcfa/setpoint" and isinstance(msg.get("model_id"), str):
+                if route.is_setpoint and isinstance(msg.get("model_id"), str):
                     self.model_id = msg["model_id"]
             except Exception as exc:  # a strange message must not stop the recording
                 c.transcode_errors += 1
                 if c.transcode_errors <= 5:
                     log.warning("cannot transcode %s: %r", route.rel, exc)
                 outs = ()
+            channels, live = self._fox_channels, self.live
             for out in outs:
-                self._emit(f, out, recv_ns)
+                ch = channels.get(out.topic) or self._new_fox_channel(out)
+                ch.log(out.data, recv_ns, None)
+                if live is not None:
+                    live.log(out, recv_ns)
+            written += len(outs)
+        if written:
+            c.written += written
+            f.messages += written
+            f.last_log_ns = recv_ns
+            self._dirty = True
         self._pending_received += 1
         if episode_end:
             self.rotate("episode_end")
 
     def _emit(self, f: McapFile, out: Out, log_ns: int) -> None:
-        self._fox_channel(out).log(out.data, log_ns, None)
+        """One message outside the sample path (scene, statistics)."""
+        ch = self._fox_channels.get(out.topic) or self._new_fox_channel(out)
+        ch.log(out.data, log_ns, None)
         f.note(log_ns)
         self.counters.written += 1
         self._dirty = True
@@ -392,6 +402,7 @@ class Recorder:
             if not path.exists():
                 break
         f = McapFile(path, self.context, self.opts["compression"], int(self.opts["chunk_kb"] * 1024))
+        f.first_log_ns = recv_ns
         self.file = f
         self.counters.files += 1
         self._file_drops_at_open = self.drops()
@@ -455,7 +466,7 @@ class Recorder:
                 0 <= now_ns - self._last_stats_ns < self.opts["stats_period_s"] * 1e9:
             self._last_stats_ns = now_ns
             view = self.stats()
-            view.pop("per_key", None)
+            view.pop("per_key")
             self._emit(self.file, Out(STATS_TOPIC, "json", STATS_SCHEMA, transcode.encode_json(view)), now_ns)
         if not 0 <= now_ns - self._last_flush_ns < self.opts["flush_s"] * 1e9:
             self.flush(now_ns)
@@ -482,7 +493,7 @@ class Recorder:
                 "dropped": self.drops(), "files": c.files, "flushes": c.flushes,
                 "durable_received": c.durable_received, "bytes_in": c.bytes_in,
                 "file": str(self.file.path) if self.file else "", "episode": self.episode.id if self.episode else "",
-                "per_key": dict(c.per_key)}
+                "per_key": {r.rel: r.received for r in list(self._routes.values()) if r is not None}}
 
 
 STATS_SCHEMA = SchemaDef("decompgrind.RecorderStats", "jsonschema", json.dumps({

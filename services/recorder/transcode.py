@@ -30,7 +30,7 @@ import inspect
 import json
 import math
 from dataclasses import dataclass
-from typing import Any, Callable, Iterable
+from typing import Any, Callable, Iterable, NamedTuple
 
 import numpy as np
 from foxglove import messages as fm
@@ -60,9 +60,8 @@ class SchemaDef:
     data: bytes
 
 
-@dataclass(frozen=True)
-class Out:
-    """One transcoded message for one channel."""
+class Out(NamedTuple):
+    """One transcoded message for one channel (a tuple: made 1000s of times a second)."""
     topic: str
     encoding: str          # message encoding: json | protobuf
     schema: SchemaDef
@@ -157,8 +156,8 @@ def compile_encoder(first: dict) -> Callable[[dict], bytes] | None:
     """A fast path for ``encode_json(jsonable(m))`` on the 1 kHz keys.
 
     Built from one message's field names and value types (numbers, strings,
-    flags, short numeric lists), it formats the JSON with one %-template and
-    gives the same bytes as the generic path. For a message with other
+    flags, short numeric lists), it formats the JSON with one %-template: the
+    same document as the generic path, numbers to 15 significant digits. For a message with other
     fields or types, or with a non-finite number, it raises ShapeMismatch
     and the caller takes the generic path. Returns None when the message
     holds anything else (arrays, maps, long lists): such keys always take
@@ -172,7 +171,9 @@ def compile_encoder(first: dict) -> Callable[[dict], bytes] | None:
         checks.append(f"type({var}) is {type(value).__name__}")
         numbers.append(var)
         args.append(var)
-        return "%r"
+        # 15 significant digits: a fixed-width format is three times cheaper
+        # than repr's shortest round trip, and float64 holds 15.9
+        return "%.15g" if type(value) is float else "%d"
 
     for i, (name, value) in enumerate(first.items()):
         if not isinstance(name, str):
@@ -452,7 +453,8 @@ class KeyTranscoder:
         self._last_plane: tuple | None = None
         parts = rel.split("/")
         self.arm_frame = ARM_FRAMES.get(parts[1]) if len(parts) == 3 and parts[0] == "hw" and parts[2] == "state" else None
-        self._encoders: dict[tuple, Callable[[dict], bytes] | None] = {}
+        self._encoders: dict[tuple, Callable[[dict], bytes] | None] = {}   # by field names
+        self._encoder: Callable[[dict], bytes] | None = None
         self.extra: list[Callable[[dict, int], Iterable[Out]]] = []
         if self.arm_frame:
             self.extra.append(self._transform)
@@ -466,17 +468,24 @@ class KeyTranscoder:
             schema = json_schema(self.schema_name, msg)
             self.json_schema_def = SchemaDef(f"decompgrind.{self.schema_name or 'Message'}", "jsonschema",
                                              json.dumps(schema, separators=(",", ":")).encode())
-        names = tuple(msg)
-        if names in self._encoders:
-            encoder = self._encoders[names]
-        else:
-            encoder = self._encoders[names] = compile_encoder(msg) if len(self._encoders) < 16 else None
         data = None
+        encoder = self._encoder           # the last shape seen: the common case
         if encoder is not None:
             try:
                 data = encoder(msg)
             except ShapeMismatch:
                 pass
+        if data is None:
+            names = tuple(msg)
+            if names not in self._encoders:
+                self._encoders[names] = compile_encoder(msg) if len(self._encoders) < 16 else None
+            encoder = self._encoders[names]
+            if encoder is not None:
+                try:
+                    data = encoder(msg)
+                    self._encoder = encoder
+                except ShapeMismatch:   # a non-finite number or another type: the generic path
+                    pass
         out = []
         if data is None:   # the generic path: anything, including arrays and non-finite numbers
             data = encode_json(jsonable(msg))
