@@ -24,11 +24,17 @@ def test_graph_loads_and_every_schema_exists():
         assert (REPO / "services" / name).is_dir(), f"graph lists {name} but services/{name} is missing"
 
 
+def _is_node(expr: ast.expr) -> bool:
+    """`node` or `<anything>.node`: the service runtime's Node (CLI-side
+    clients in the same folder use other objects and are not graph services)."""
+    return (isinstance(expr, ast.Name) and expr.id == "node") or (isinstance(expr, ast.Attribute) and expr.attr == "node")
+
+
 def _key_uses(path: Path):
     """(role, key) for every node.<publisher|subscribe|serve|query>("literal", ...) call."""
     tree = ast.parse(path.read_text(), str(path))
     for call in ast.walk(tree):
-        if (isinstance(call, ast.Call) and isinstance(call.func, ast.Attribute)
+        if (isinstance(call, ast.Call) and isinstance(call.func, ast.Attribute) and _is_node(call.func.value)
                 and call.func.attr in ROLE_OF_CALL and call.args
                 and isinstance(call.args[0], ast.Constant) and isinstance(call.args[0].value, str)):
             yield ROLE_OF_CALL[call.func.attr], call.args[0].value, call.lineno
