@@ -265,6 +265,13 @@ def _wait_alive(session: zenoh.Session, key: str, timeout: float, proc: subproce
     raise RuntimeError(f"{key} did not come up within {timeout} s")
 
 
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process so far (Linux /proc)."""
+    with open(f"/proc/{pid}/stat") as fh:
+        fields = fh.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def _status(session: zenoh.Session, cell: str) -> dict:
     from decompgrind.shared import runtime
     return runtime.query(session, keys.key(cell, "recorder/status"), {}, timeout=10.0)
@@ -279,6 +286,7 @@ def run_step(session: zenoh.Session, pub: Publisher, cell: str, scale: float, wa
     sent = sum(len(b) for b in batches)
     payload_bytes = sum(len(p) for b in batches for _r, p in b)
     before = _status(session, cell)
+    cpu0 = cpu_seconds(before["pid"])
     t0 = time.perf_counter()
     publish_s = paced_publish(pub, batches, TICK_S / scale)
     # The recorder's time: from the first publish until it has taken in every
@@ -296,13 +304,16 @@ def run_step(session: zenoh.Session, pub: Publisher, cell: str, scale: float, wa
             break
         time.sleep(0.02)
     taken_s = time.perf_counter() - t0
+    cpu_s = cpu_seconds(before["pid"]) - cpu0
     received = st["received"] - before["received"]
     dropped = st["dropped"] - before["dropped"]
     return {"scale": scale, "target_msgs_per_s": sent / (ticks * TICK_S / scale), "sent": sent,
             "received": received, "dropped": dropped, "missing": sent - received - dropped,
             "publish_s": publish_s, "publish_msgs_per_s": sent / publish_s, "recorder_s": taken_s,
             "msgs_per_s": received / taken_s, "mb_per_s": payload_bytes / 1e6 / taken_s,
-            "written": st["written"] - before["written"]}
+            "written": st["written"] - before["written"], "recorder_cpu_s": cpu_s,
+            "recorder_cpu_us_per_msg": cpu_s / max(1, received) * 1e6,
+            "publisher_limited": sent / publish_s < 0.9 * sent / (ticks * TICK_S / scale)}
 
 
 def measure(scales: list[float], wall_s: float, cell: str = "bench", keep: str | None = None) -> dict:
@@ -334,7 +345,7 @@ def measure(scales: list[float], wall_s: float, cell: str = "bench", keep: str |
             for scale in scales:
                 step = run_step(session, pub, cell, scale, wall_s, traffic)
                 steps.append(step)
-                if step["dropped"] or step["missing"] or step["publish_msgs_per_s"] < 0.9 * step["target_msgs_per_s"]:
+                if step["dropped"] or step["missing"] or step["publisher_limited"]:
                     break
             final = _status(session, cell)
             pub.close()
@@ -363,6 +374,9 @@ def measure(scales: list[float], wall_s: float, cell: str = "bench", keep: str |
         "nominal_msgs_per_s": nominal,
         "ratio": (best["msgs_per_s"] / nominal) if best else 0.0,
         "goal_ratio": 10.0,
+        "recorder_cpu_us_per_msg": best["recorder_cpu_us_per_msg"] if best else 0.0,
+        "cores": os.cpu_count(),
+        "load_avg_1m": os.getloadavg()[0],
         "steps": steps,
         "file_mb": file_bytes / 1e6,
         "written_messages": final["written"],
@@ -387,9 +401,11 @@ def main(argv: list[str]) -> int:
     print(f"recorder throughput (nominal cell traffic {result['nominal_msgs_per_s']:.0f} msgs/s from shared/graph.toml)")
     for s in result["steps"]:
         print(f"  {s['scale']:5.1f}x: target {s['target_msgs_per_s']:8.0f}/s  published {s['publish_msgs_per_s']:8.0f}/s  "
-              f"recorded {s['msgs_per_s']:8.0f}/s  {s['mb_per_s']:6.2f} MB/s  dropped {s['dropped']}  missing {s['missing']}")
+              f"recorded {s['msgs_per_s']:8.0f}/s  {s['mb_per_s']:6.2f} MB/s  dropped {s['dropped']}  missing {s['missing']}"
+              f"  recorder CPU {s['recorder_cpu_us_per_msg']:.1f} us/msg{'  (publisher-limited)' if s['publisher_limited'] else ''}")
     print(f"  sustained with zero drops: {result['msgs_per_s']:.0f} msgs/s, {result['mb_per_s']:.2f} MB/s "
-          f"= {result['ratio']:.1f}x nominal (goal >= {result['goal_ratio']:.0f}x)")
+          f"= {result['ratio']:.1f}x nominal (goal >= {result['goal_ratio']:.0f}x); "
+          f"{result['cores']} cores, load average {result['load_avg_1m']:.1f}")
     return 0
 
 

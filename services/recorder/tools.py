@@ -133,32 +133,30 @@ def replay(path: str, rate: float = 1.0, connect: list[str] | None = None, cell:
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(connect))
     g = graph.load()
-    pubs: dict[str, zenoh.Publisher] = {}
-    published, first_log, last_log = 0, 0, 0
+    pubs: dict[str, zenoh.Publisher | None] = {}     # recorded topic -> publisher (None: not replayed)
+    published, first_log, last_log, wall = 0, 0, 0, 0.0
     with zenoh.open(conf) as session:
-        def publisher(topic: str):
+        def declare(topic: str) -> zenoh.Publisher | None:
             m = _KEY.match(topic)
             rel = m.group(2) if m else None
             if rel is None or (include and not any(p.fullmatch(rel) for p in include)) \
                     or any(p.fullmatch(rel) for p in exclude or []):
                 pubs[topic] = None
                 return None
-            out_key = keys.key(cell, rel) if cell else topic
             spec = g.spec_for(rel)
-            pub = session.declare_publisher(out_key, **QOS[spec.qos if spec else "event"])
-            pubs[topic] = pub
-            if wait_s > 0 and not pubs_matched[0]:
+            pub = session.declare_publisher(keys.key(cell, rel) if cell else topic,
+                                            **QOS[spec.qos if spec else "event"])
+            if all(p is None for p in pubs.values()):   # the first key: let a subscriber match first
                 deadline = time.monotonic() + wait_s
                 while not pub.matching_status.matching and time.monotonic() < deadline:
                     time.sleep(0.02)
-                pubs_matched[0] = pub.matching_status.matching
+            pubs[topic] = pub
             return pub
 
-        pubs_matched = [False]
         t0 = None
         wall0 = time.perf_counter()
         for topic, data, log_time in files.iter_raw(path):
-            pub = pubs[topic] if topic in pubs else publisher(topic)
+            pub = pubs[topic] if topic in pubs else declare(topic)
             if pub is None:
                 continue
             if t0 is None:
