@@ -315,6 +315,9 @@ def test_a_file_cut_anywhere_recovers_to_an_indexed_prefix(tmp_path):
                 assert len(got) == durable, name      # everything flushed is there
             else:
                 assert 0 < len(got) <= durable
-    with pytest.raises(files.RecordingError, match="not an MCAP file"):
-        (tmp_path / "junk.mcap").write_bytes(b"hello")
-        files.recover(tmp_path / "junk.mcap")
+    (tmp_path / "junk.mcap").write_bytes(b"hello")
+    for bad in (files.recover, files.summarize):
+        with pytest.raises(files.RecordingError, match="not an MCAP file"):
+            bad(tmp_path / "junk.mcap")
+        with pytest.raises(files.RecordingError, match="cannot open"):
+            bad(tmp_path / "missing.mcap")

@@ -114,14 +114,14 @@ def iter_raw(path: str | Path) -> Iterator[tuple[str, bytes, int]]:
 def summarize(path: str | Path) -> dict:
     """What `decompgrind info` shows: channels, counts, duration, drops, metadata."""
     path = Path(path)
-    out: dict = {"file": str(path), "bytes": path.stat().st_size if path.exists() else 0}
+    if not _has_magic(path):
+        raise RecordingError(f"{path}: not an MCAP file (no MCAP magic at the start)")
+    out: dict = {"file": str(path), "bytes": path.stat().st_size}
     with _open(path) as fh:
         try:
             reader = make_reader(fh)
             summary = reader.get_summary()
-        except (McapError, struct.error, ValueError, EOFError) as exc:
-            if "magic" in str(exc).lower() and not _has_magic(path):
-                raise RecordingError(f"{path}: not an MCAP file") from None
+        except (McapError, struct.error, ValueError, EOFError):
             summary = None
         if summary is not None:
             stats = summary.statistics
@@ -175,7 +175,7 @@ def summarize(path: str | Path) -> dict:
 
 
 def _has_magic(path: Path) -> bool:
-    with open(path, "rb") as fh:
+    with _open(path) as fh:
         return fh.read(8) == b"\x89MCAP0\r\n"
 
 
