@@ -19,6 +19,7 @@ import zenoh
 
 from conftest import REPO, zquery
 from decompgrind.services.controller import law
+from decompgrind.services.controller.modes import rotation_angle
 from decompgrind.services.controller.settings import DEFAULTS
 from decompgrind.shared import codec
 
@@ -35,8 +36,10 @@ class Tap:
         self.states: list[dict] = []
         self.events: list[dict] = []
         self.lock = threading.Lock()
+        self.follower: list[dict] = []
         self.subs = [session.declare_subscriber(f"{CELL}/ctl/state", self._add(self.states)),
-                     session.declare_subscriber(f"{CELL}/ctl/event", self._add(self.events))]
+                     session.declare_subscriber(f"{CELL}/ctl/event", self._add(self.events)),
+                     session.declare_subscriber(f"{CELL}/hw/follower/state", self._add(self.follower))]
 
     def _add(self, into):
         def on_sample(sample):
@@ -108,6 +111,27 @@ def test_speed_segment_on_wp_s1_reaches_the_surface(cell, zsession):
     assert abs(at_end["c_con"] - 19.5) < DEFAULTS["eps_mm"]
     st = status(zsession)
     assert st["segments"] == 1 and st["last_reason"] == "surface_reached" and st["mode"] == "idle"
+    tap.close()
+
+
+def test_move_turns_the_workpiece_only_behind_the_safe_x(cell, zsession):
+    _, tap = cell("WP-S1")
+    target = [-0.05, 0.0, 0.01, 0.0, 0.6, 0.0]
+    reply = zquery(zsession, f"{CELL}/ctl/move", {"pose": target, "timeout_s": 30.0}, 120)
+    assert reply["ok"] and reply["reason"] == "reached", reply
+    tap.settle()
+    moving = [s for s in tap.states if s["mode"] == "move"]
+    assert moving and moving[-1]["z_f"][0] == pytest.approx(target[0], abs=3e-4)
+    assert moving[-1]["z_f"][1] == pytest.approx(target[2], abs=3e-4)
+    # the tool turned: the follower's own state reports its pose
+    assert rotation_angle(tap.follower[-1]["pose"][3:], target[3:]) < 0.02
+    assert tap.follower[-1]["pose"][1] == pytest.approx(target[1], abs=3e-4)
+    refused = None
+    try:
+        zquery(zsession, f"{CELL}/ctl/move", {"pose": [0.05, 0.0, 0.0, 0.0, 0.0, 0.0]}, 30)
+    except Exception as exc:
+        refused = str(exc)
+    assert refused and "workspace" in refused
     tap.close()
 
 

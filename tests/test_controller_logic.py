@@ -218,7 +218,7 @@ def test_command_guard_replaces_bad_commands_by_a_brake():
     arm = modes.Arm(0.0, 0, (-0.02, 0.0), (0.01, 0.0), (0.0, 0.0), (-0.02, 0.0, 0.0, 0.0, 0.0, 0.0))
     good = modes.Commands((1.0, 0.0), (1.0, 0.0), arm.pose, arm.pose, arm.z(), "hold")
     assert guard.check(good, arm, arm) == (good, None)
-    for bad_u in ((math.nan, 0.0), (0.0, math.inf), (500.0, 0.0)):
+    for bad_u in ((math.nan, 0.0), (0.0, math.inf), (math.inf, -math.inf), (500.0, 0.0)):
         cmds, problem = guard.check(modes.Commands((0.0, 0.0), bad_u, arm.pose, arm.pose, arm.z(), "hold"), arm, arm)
         assert problem and cmds.u_f == law.brake_input(GAINS, arm.dx)
     ahead = modes.Commands((0.0, 0.0), (0.0, 0.0), arm.pose, (0.01,) + arm.pose[1:], arm.z(), "demonstrate")
@@ -230,7 +230,9 @@ def test_command_guard_replaces_bad_commands_by_a_brake():
     assert guard.check(modes.Commands((0.0, 0.0), (-1.0, 0.0), arm.pose, beyond.pose, arm.z(), "hold"), arm, beyond)[1] is None
     fast = modes.Arm(0.0, 0, (-0.02, 0.0), (0.5, 0.0), (0.0, 0.0), arm.pose)
     assert guard.check(modes.Commands((0.0, 0.0), (5.0, 0.0), arm.pose, arm.pose, arm.z(), "hold"), arm, fast)[1]
-    assert guard.replaced == 6
+    nan_pose = modes.Commands((0.0, 0.0), (0.0, 0.0), arm.pose, (-0.02, 0.0, 0.0, math.inf, -math.inf, 0.0), arm.z(), "hold")
+    assert guard.check(nan_pose, arm, arm)[1] == "follower: non-finite command"
+    assert guard.replaced == 8
 
 
 def test_setpoint_limits():

@@ -74,7 +74,10 @@ def check_setpoint(msg: dict, cfg: dict) -> None:
 
 
 def _finite(values: Sequence[float]) -> bool:
-    return all(math.isfinite(v) for v in values)
+    # A sum is non-finite when any term is (NaN and inf propagate; +inf + -inf
+    # is NaN) or when the terms are astronomically large, which no limit allows
+    # either: one C-level pass instead of a Python loop on the 1 kHz path.
+    return math.isfinite(sum(values))
 
 
 class CommandGuard:
@@ -93,17 +96,17 @@ class CommandGuard:
         self.last_reason = ""
 
     def _arm_problem(self, name: str, u: Sequence[float], pose: Sequence[float], arm: Arm) -> str | None:
-        if not (_finite(u) and _finite(pose)):
+        if not (math.isfinite(u[0] + u[1]) and _finite(pose)):
             return f"{name}: non-finite command"
         lo, hi = self.box[name]
+        u_max, dx_max = self.u_max, self.dx_max
         for axis, world in ((0, 0), (1, 2)):
-            if abs(u[axis]) > self.u_max[axis]:
-                return f"{name}: u[{axis}] = {u[axis]:.1f} N over {self.u_max[axis]}"
-            pushing = u[axis] * arm.dx[axis] > 0
-            if abs(arm.dx[axis]) > self.dx_max[axis] and pushing:
-                return f"{name}: speed {arm.dx[axis]:.3f} m/s over {self.dx_max[axis]} on axis {axis}"
-            x = arm.x[axis]
-            if (x < lo[world] and u[axis] < 0) or (x > hi[world] and u[axis] > 0):
+            ua, va, x = u[axis], arm.dx[axis], arm.x[axis]
+            if abs(ua) > u_max[axis]:
+                return f"{name}: u[{axis}] = {ua:.1f} N over {u_max[axis]}"
+            if abs(va) > dx_max[axis] and ua * va > 0:
+                return f"{name}: speed {va:.3f} m/s over {dx_max[axis]} on axis {axis}"
+            if (x < lo[world] and ua < 0) or (x > hi[world] and ua > 0):
                 return f"{name}: x[{axis}] = {x:.4f} m outside the workspace, pushed further out"
         # Of the pose target the arm follows Y and the orientation; its X and Z
         # only report the law's reference (the force command drives them).

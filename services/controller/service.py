@@ -88,6 +88,7 @@ class Stats:
         self.pub, self.period = publisher, period_s
         self.capacity = capacity
         self.compute = array("d", bytes(8 * capacity))
+        self.cpu = array("d", bytes(8 * capacity))
         self.late = array("d", bytes(8 * capacity))
         self.n = 0
         self.window_start = time.monotonic()
@@ -97,9 +98,12 @@ class Stats:
         self.thread = threading.Thread(target=self._work, daemon=True, name="ctl-stats")
         self.thread.start()
 
-    def add(self, compute_s: float, late_s: float) -> None:
+    def add(self, compute_s: float, cpu_s: float, late_s: float) -> None:
+        """One cycle: wall time of its work, CPU time of the loop's thread for
+        it (the same minus preemption), and how late the cycle woke up."""
         if self.n < self.capacity:
             self.compute[self.n] = compute_s
+            self.cpu[self.n] = cpu_s
             self.late[self.n] = late_s
             self.n += 1
 
@@ -107,8 +111,8 @@ class Stats:
         if now - self.window_start < 1.0:
             return
         n = self.n
-        self.jobs.put((self.compute[:n], self.late[:n], now - self.window_start, misses - self.misses_at_start,
-                       t_cell, misses, cycles, extra))
+        self.jobs.put((self.compute[:n], self.cpu[:n], self.late[:n], now - self.window_start,
+                       misses - self.misses_at_start, t_cell, misses, cycles, extra))
         self.n, self.window_start, self.misses_at_start = 0, now, misses
 
     def _work(self) -> None:
@@ -116,12 +120,13 @@ class Stats:
             job = self.jobs.get()
             if job is None:
                 return
-            compute, late, window, misses, t_cell, total_misses, cycles, extra = job
+            compute, cpu, late, window, misses, t_cell, total_misses, cycles, extra = job
             n = len(compute)
             cpt = realtime.percentiles([c * 1e6 for c in compute])
+            cpu_us = realtime.percentiles([c * 1e6 for c in cpu])
             lat = realtime.percentiles([v * 1e6 for v in late])
             msg = {"t": t_cell, "window_s": window, "cycles": n, "period_s": self.period,
-                   "compute_us": cpt, "lateness_us": lat, "deadline_misses": misses,
+                   "compute_us": cpt, "cpu_us": cpu_us, "lateness_us": lat, "deadline_misses": misses,
                    "miss_rate": misses / n if n else 0.0, "total_misses": total_misses,
                    "total_cycles": cycles, **extra}
             msg = {k: ({kk: (vv if math.isfinite(vv) else 0.0) for kk, vv in v.items()} if isinstance(v, dict) else v)
@@ -377,7 +382,7 @@ class Controller:
         misses = 0
         leader = follower = None
         while not self.node.stopping.is_set():
-            start = time.perf_counter()
+            start, cpu0 = time.perf_counter(), time.thread_time()
             try:
                 pair = self.backend.read(0.0)
                 wall_now = time.monotonic()
@@ -390,7 +395,7 @@ class Controller:
                         self.event("peer_lost", f"no arm state for {wall_now - self.backend.last_arrival:.3f} s")
                         self._finish(kind, reply)
                     self.command(leader, follower, wall_now)
-                    self.stats.add(time.perf_counter() - start, late)
+                    self.stats.add(time.perf_counter() - start, time.thread_time() - cpu0, late)
             except BackendError as exc:
                 self.backend_fault(str(exc), follower)
                 time.sleep(0.1)      # the arms are unreachable: retry gently
@@ -430,15 +435,14 @@ class Controller:
             self.take_inputs(leader, follower)
             if self.sup.active and follower is not None:
                 if unanswered:
-                    start = time.perf_counter()
                     waited_out = False
                     if self.sup.needs_setpoint(follower.seq):
                         waited_out = not self.wait_setpoint(follower.seq)
                         self.take_inputs(leader, follower)
-                        start = time.perf_counter()
+                    start, cpu0 = time.perf_counter(), time.thread_time()
                     self.command(leader, follower, time.monotonic(), waited_out)
                     unanswered = False
-                    self.stats.add(time.perf_counter() - start, 0.0)
+                    self.stats.add(time.perf_counter() - start, time.thread_time() - cpu0, 0.0)
                 elif wall_now - last_tick_wall > wait_s:
                     kind, reply = self.sup.abandon("peer_lost", follower.t)
                     self.event("peer_lost", f"no tick for {wall_now - last_tick_wall:.1f} s")

@@ -27,6 +27,7 @@ class SimhwBackend(ArmBackend):
         self._last_pair = None
         self.last_arrival = 0.0
         self.repeats = 0
+        self._woken = False
         self.pubs = None
 
     def connect(self) -> None:
@@ -52,7 +53,9 @@ class SimhwBackend(ArmBackend):
     def read(self, timeout: float) -> tuple[dict, dict] | None:
         with self.cond:
             if self.node.clock == "lockstep":
-                if not self.cond.wait_for(lambda: self.arrivals > self.consumed, timeout):
+                ready = self.cond.wait_for(lambda: self.arrivals > self.consumed or self._woken, timeout)
+                self._woken = False
+                if not ready or self.arrivals == self.consumed:
                     return None
                 self.consumed = self.arrivals
             leader, follower = self.latest
@@ -61,8 +64,9 @@ class SimhwBackend(ArmBackend):
             return leader, follower
 
     def wake(self) -> None:
-        """Let a blocked read() return early (a request or an e-stop came)."""
+        """Make a blocked read() return early (a request or an e-stop came)."""
         with self.cond:
+            self._woken = True
             self.cond.notify_all()
 
     def send(self, leader_cmd: dict, follower_cmd: dict) -> tuple[dict, dict]:

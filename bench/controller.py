@@ -1,0 +1,154 @@
+"""`decompgrind bench controller`: the 1 kHz loop's compute time and deadline
+misses, beside an empty paced loop measured in the same run.
+
+Both run on the wall clock against the simulated cell (router and simhw as
+their own processes, as deployed):
+
+1. empty: this process runs ``shared.realtime.Pacer`` at the control period
+   with no work for ``--seconds``: the misses the machine causes by itself.
+2. controller: ``decompgrind run controller`` (wall clock) drives a
+   demonstration segment on WP-T1 (the bilateral law with the simulated
+   demonstrator, ctl/state at 1 kHz) for ``--seconds``; its once-a-second
+   ``ctl/stats`` windows give compute time per cycle (read the latest
+   states, supervisor and law, safety checks, two commands and ctl/state
+   published), the loop thread's CPU time for the same work (what the
+   work costs without preemption by other threads and processes), and
+   deadline misses.
+
+Compute percentiles over the run: p50 = median of the windows' p50, p99 =
+the worst window's p99, max = the worst window's max. Miss rates are misses
+per cycle; ``miss_ratio`` = controller / empty, each rate floored at one
+miss per run so that the ratio is defined when a loop had none.
+Goal: compute p99 <= 150 us, miss_ratio <= 1.5.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import threading
+import time
+
+from decompgrind.services.launcher.procset import BIN, ProcessSet
+from decompgrind.shared import codec, realtime
+from decompgrind.shared.runtime import query
+
+CELL = "bench"
+
+
+def empty_loop(seconds: float, period: float) -> dict:
+    pacer = realtime.Pacer(period)
+    late = []
+    end = time.perf_counter() + seconds
+    while time.perf_counter() < end:
+        late.append(pacer.wait())
+    return {"cycles": pacer.cycles, "misses": pacer.misses, "miss_rate": pacer.misses / max(1, pacer.cycles),
+            "lateness_us": realtime.percentiles([v * 1e6 for v in late])}
+
+
+def wait_alive(session, service: str, timeout: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if any(r.ok is not None for r in session.liveliness().get(f"grind/{CELL}/alive/{service}", timeout=1.0)):
+            return
+        time.sleep(0.1)
+    raise RuntimeError(f"{service} did not come up within {timeout} s")
+
+
+def controller_run(cell: ProcessSet, session, seconds: float, period: float) -> dict:
+    cmd = [str(BIN), "run", "controller", "--cell", CELL, "--clock", "wall",
+           "--set", f'zenoh.connect=["{cell.endpoint}"]', "--set", f"controller.period_s={period}"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    windows: list[dict] = []
+    lock = threading.Lock()
+
+    def on_stats(sample) -> None:
+        with lock:
+            windows.append(codec.decode(sample.payload.to_bytes()))
+    sub = session.declare_subscriber(f"grind/{CELL}/ctl/stats", on_stats)
+    reply: dict = {}
+    try:
+        wait_alive(session, "controller")
+        query(session, f"grind/{CELL}/hw/reset", {"workpiece": "WP-T1", "seed": 0}, 30)
+        time.sleep(1.5)          # the controller holds the arms; the first stats window is start-up
+        with lock:
+            windows.clear()
+        request = {"id": "bench", "method": "demonstrate", "plane": [0.0, 0.0, 0.5], "timeout_s": seconds,
+                   "lead_mm": 20.0}
+        worker = threading.Thread(target=lambda: reply.update(
+            query(session, f"grind/{CELL}/ctl/segment", request, seconds + 60)), daemon=True)
+        worker.start()
+        time.sleep(seconds)
+        worker.join(30)
+        with lock:
+            got = [w for w in windows if w["cycles"] > 0]
+    finally:
+        sub.undeclare()
+        proc.terminate()
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+    if not got:
+        raise RuntimeError("no ctl/stats from the controller")
+    cycles = sum(w["cycles"] for w in got)
+    misses = sum(w["deadline_misses"] for w in got)
+    return {
+        "cycles": cycles, "misses": misses, "miss_rate": misses / cycles, "windows": len(got),
+        "compute_us": {"p50": statistics.median(w["compute_us"]["p50"] for w in got),
+                       "p99": max(w["compute_us"]["p99"] for w in got),
+                       "max": max(w["compute_us"]["max"] for w in got)},
+        "cpu_us": {"p50": statistics.median(w["cpu_us"]["p50"] for w in got),
+                   "p99": max(w["cpu_us"]["p99"] for w in got),
+                   "max": max(w["cpu_us"]["max"] for w in got)},
+        "lateness_us": {"p50": statistics.median(w["lateness_us"]["p50"] for w in got),
+                        "p99": max(w["lateness_us"]["p99"] for w in got),
+                        "max": max(w["lateness_us"]["max"] for w in got)},
+        "segment_reason": reply.get("reason"),
+    }
+
+
+def measure(seconds: float, period: float) -> dict:
+    with ProcessSet(["simhw"], cell=CELL, clock="wall") as cell:
+        with cell.session() as session:
+            empty = empty_loop(seconds, period)
+            ctl = controller_run(cell, session, seconds, period)
+    floor_c, floor_e = 1.0 / ctl["cycles"], 1.0 / empty["cycles"]
+    return {
+        "period_s": period, "seconds": seconds,
+        "compute_us": ctl["compute_us"], "cpu_us": ctl["cpu_us"], "lateness_us": ctl["lateness_us"],
+        "miss_rate": ctl["miss_rate"], "empty_miss_rate": empty["miss_rate"],
+        "miss_ratio": max(ctl["miss_rate"], floor_c) / max(empty["miss_rate"], floor_e),
+        "cycles": ctl["cycles"], "empty_cycles": empty["cycles"],
+        "empty_lateness_us": empty["lateness_us"], "windows": ctl["windows"],
+        "segment_reason": ctl["segment_reason"],
+        "goal": {"compute_p99_us": 150.0, "miss_ratio": 1.5},
+    }
+
+
+def main(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="decompgrind bench controller", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument("--seconds", type=float, default=10.0, help="length of each of the two runs")
+    parser.add_argument("--period", type=float, default=0.001, help="control period (s)")
+    args = parser.parse_args(argv)
+    r = measure(args.seconds, args.period)
+    if args.json:
+        print(json.dumps(r))
+        return 0
+    c, u, l, e = r["compute_us"], r["cpu_us"], r["lateness_us"], r["empty_lateness_us"]
+    print(f"controller loop at {1 / r['period_s']:.0f} Hz, {r['seconds']:.0f} s each (demonstration on WP-T1, wall clock)")
+    print(f"  compute:      p50 {c['p50']:.0f} us  p99 {c['p99']:.0f} us  max {c['max']:.0f} us   (goal p99 <= 150 us)")
+    print(f"  CPU of it:    p50 {u['p50']:.0f} us  p99 {u['p99']:.0f} us  max {u['max']:.0f} us   (the same, minus preemption)")
+    print(f"  wake-up late: p50 {l['p50']:.0f} us  p99 {l['p99']:.0f} us  max {l['max']:.0f} us")
+    print(f"  misses:       {r['miss_rate'] * 100:.2f} % of {r['cycles']} cycles")
+    print(f"  empty loop:   {r['empty_miss_rate'] * 100:.2f} % of {r['empty_cycles']} cycles, "
+          f"wake-up late p99 {e['p99']:.0f} us")
+    print(f"  miss ratio:   {r['miss_ratio']:.2f}   (goal <= 1.5)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
