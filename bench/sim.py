@@ -1,6 +1,7 @@
 """`decompgrind bench sim [--json]`: the simulated cell's costs.
 
-- step_us: compute of one 1 kHz ``Cell.step`` including material removal, in
+- step_us (wall clock) and step_cpu_us (thread CPU time, without the
+  preemptions of a shared machine): compute of one 1 kHz ``Cell.step`` including material removal, in
   two grinding scenarios (WP-S1 fed at Demo-Speed-1's 3.8 mm/s for 4.5 s:
   many bins crossed; WP-E1's top face at 0.5 mm/s for 15 s: big bins
   cleared), timed around the step alone. Goal p99 <= 100 us.
@@ -37,25 +38,29 @@ from decompgrind.shared import workpiece as workpieces
 HOLD = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
 
-def step_times(workpiece: str, speed_mm_s: float, steps: int, seed: int = 0) -> tuple[list[float], dict]:
+def step_times(workpiece: str, speed_mm_s: float, steps: int, seed: int = 0) -> tuple[list[float], list[float], dict]:
+    """Wall-clock and thread-CPU microseconds of each step (CPU time leaves
+    out the preemptions of a shared machine)."""
     cfg = copy.deepcopy(DEFAULTS)
     cell = Cell(cfg, workpieces.load(workpiece), seed)
     x = -(cell.solid.s + 0.2) * 1e-3
     cell.follower.x0 = cell.leader.x0 = x
     a = cfg["arms"]
     x_ref = x
-    times = []
-    clock = time.perf_counter_ns
+    times, cpu = [], []
+    clock, cpu_clock = time.perf_counter_ns, time.thread_time_ns
     for _ in range(steps):
         lead, fol, _op = cell.states
         x_ref += speed_mm_s * 1e-6
         cl, cf = approach_commands(lead, fol, x_ref, speed_mm_s * 1e-3, a["follower_mass_kg"],
                                    a["leader_mass_kg"], a["damping_ns_m"])
         c_l, c_f = Command(cl["u"][0], cl["u"][1], HOLD), Command(cf["u"][0], cf["u"][1], HOLD)
-        t0 = clock()
+        c0, t0 = cpu_clock(), clock()
         cell.step(c_l, c_f)
-        times.append((clock() - t0) * 1e-3)
-    return times, {"removed_mm3": cell.solid.swept_volume, "fn_last": cell.fn}
+        t1, c1 = clock(), cpu_clock()
+        times.append((t1 - t0) * 1e-3)
+        cpu.append((c1 - c0) * 1e-3)
+    return times, cpu, {"removed_mm3": cell.solid.swept_volume, "fn_last": cell.fn}
 
 
 def profile_ms(repeats: int = 3) -> float:
@@ -124,14 +129,16 @@ def main(argv: list[str] | None = None) -> int:
     realtime.freeze_gc()        # as the service runs its loop
     # (workpiece, feed mm/s, steps): each stays in contact with material to the end
     scenarios = {"WP-S1@3.8mm/s": ("WP-S1", 3.8, 4500), "WP-E1@0.5mm/s": ("WP-E1", 0.5, 15000)}
-    all_times, per = [], {}
+    all_times, all_cpu, per = [], [], {}
     for label, (wp, speed, steps) in scenarios.items():
-        times, info = step_times(wp, speed, max(100, int(steps * args.scale)))
-        per[label] = {**realtime.percentiles(times), **info}
+        times, cpu, info = step_times(wp, speed, max(100, int(steps * args.scale)))
+        per[label] = {**realtime.percentiles(times), "cpu_p99": realtime.percentiles(cpu)["p99"], **info}
         all_times += times
+        all_cpu += cpu
     import gc
     gc.enable()
-    result = {"step_us": realtime.percentiles(all_times), "step_us_by_scenario": per,
+    result = {"step_us": realtime.percentiles(all_times), "step_cpu_us": realtime.percentiles(all_cpu),
+              "step_us_by_scenario": per,
               "profile_ms": profile_ms()}
     obs, points = observation_seconds()
     result.update({"observation_s": obs, "observation_points": points,
@@ -151,9 +158,12 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(result))
     else:
         s = result["step_us"]
+        c = result["step_cpu_us"]
         print(f"step compute: p50 {s['p50']:.1f} us  p99 {s['p99']:.1f} us  max {s['max']:.1f} us (goal p99 <= 100)")
+        print(f"  thread CPU time: p50 {c['p50']:.1f} us  p99 {c['p99']:.1f} us  max {c['max']:.1f} us")
         for label, v in per.items():
-            print(f"  {label}: p50 {v['p50']:.1f}  p99 {v['p99']:.1f}  max {v['max']:.1f} us, removed {v['removed_mm3']:.0f} mm^3")
+            print(f"  {label}: p50 {v['p50']:.1f}  p99 {v['p99']:.1f}  max {v['max']:.1f} us (CPU p99 {v['cpu_p99']:.1f}),"
+                  f" removed {v['removed_mm3']:.0f} mm^3")
         print(f"area profile (WP-E1, new orientation): {result['profile_ms']:.1f} ms")
         print(f"observation ({result['observation_views']} views, {points} points): {obs:.3f} s (goal <= 1 s)")
         if not args.no_bus:

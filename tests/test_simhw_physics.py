@@ -111,7 +111,8 @@ def test_the_removed_shape_is_the_planar_cut():
     for _ in range(200):
         solid.remove(25.0, -1e9)
     solid.flush()
-    proj = solid.centres.astype(np.float64) @ n
+    c = solid.centres
+    proj = c[:, 0] * n[0] + c[:, 1] * n[1] + c[:, 2] * n[2]   # as the solid computes it, no BLAS
     assert np.array_equal(solid.alive, proj <= solid.s)
     assert len(solid.cuts) == 1
     assert np.allclose(solid.cuts[0][0], n) and solid.cuts[0][1] == solid.s

@@ -138,7 +138,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", help="save the trace here (.npy)")
     args = parser.parse_args(argv)
     from decompgrind.shared.settings import REPO_ROOT
-    conf = zenoh.Config.from_file(str(REPO_ROOT / "deploy/zenoh/client.json5"))
+    # a peer, like the services: direct loopback links to simhw, not through the router
+    conf = zenoh.Config.from_file(str(REPO_ROOT / "deploy/zenoh/peer.json5"))
     conf.insert_json5("connect/endpoints", json.dumps([args.connect]))
     with zenoh.open(conf) as session:
         trace, wall = play(session, args.cell, args.workpiece, args.seed, args.ticks, args.speed_mm_s)

@@ -42,7 +42,9 @@ class VoxelSolid:
         inside = workpiece.inside_initial(grid)
         # Only occupied voxels are kept: their grid index and centre.
         self.index = np.flatnonzero(inside)
-        self.centres = grid[inside].astype(np.float32)
+        self.centres = grid[inside]
+        # the same coordinates as contiguous columns: projections stream through them
+        self._columns = tuple(np.ascontiguousarray(self.centres[:, i]) for i in range(3))
         self.alive = np.ones(len(self.index), dtype=bool)
         if not len(self.index):
             raise ValueError(f"{workpiece.path}: no voxel of {voxel_mm} mm lies inside the initial solid")
@@ -94,9 +96,8 @@ class VoxelSolid:
         if not len(ids):
             self._clear_profile(keep_normal=True)
             return
-        c = self.centres[ids]
-        # explicit products instead of a BLAS call: bit-identical everywhere
-        proj = c[:, 0].astype(np.float64) * n[0] + c[:, 1].astype(np.float64) * n[1] + c[:, 2].astype(np.float64) * n[2]
+        cx, cy, cz = self._columns
+        proj = (cx * n[0] + cy * n[1] + cz * n[2])[ids]
         extent = self.h * (abs(n[0]) + abs(n[1]) + abs(n[2]))
         # spread each voxel's volume over [c - extent/2, c + extent/2]: a box
         # kernel over bins with fractional end taps (sums to 1: mass is kept)
@@ -119,16 +120,16 @@ class VoxelSolid:
         self.s = s_bot + (top + 1) * self.bin       # leading face: top of the profile
         self.s_start = self.s
         self.swept_volume = 0.0                     # integral of A ds since set_normal
-        # voxels sorted by bin, top first: clearing a bin is one slice
-        order = np.argsort(-bins, kind="stable")
+        # voxels sorted by bin, top first: clearing a bin is one slice. Bin
+        # indices fit 16 bits, for which numpy's stable sort is a radix sort (O(n))
+        key = (nbins - 1 - bins).astype(np.int16 if nbins < 32767 else np.int32)
+        order = np.argsort(key, kind="stable")
         self._order = ids[order]
         per_bin = np.bincount(bins, minlength=nbins)
         # _above[j] = number of voxels in bins > j (a prefix of _order)
         self._above = (np.cumsum(per_bin[::-1])[::-1] - per_bin).tolist()
         self._cleared = 0
         self._bin_of_s = min(int((self.s - s_bot) // self.bin), nbins - 1)
-        self._proj_sorted = proj[order]
-        self.reach_mm = self._reach()
 
     def remove(self, volume: float, floor: float) -> float:
         """Grind ``volume`` mm^3 off the leading face, never below ``floor``
@@ -168,11 +169,16 @@ class VoxelSolid:
         # within bin j: the voxels whose centre lies beyond the face
         start, end = self._cleared, self._above[j - 1] if j > 0 else len(self._order)
         if end > start:
-            beyond = self._proj_sorted[start:end] > self.s
-            self.alive[self._order[start:end][beyond]] = False
+            ids = self._order[start:end]
+            self.alive[ids[self._project(self.centres[ids], self.normal) > self.s]] = False
         if self.s < self.s_start - 1e-12:
             self._record_cut(self.normal, self.s)
             self.s_start = self.s
+
+    @staticmethod
+    def _project(c: np.ndarray, n) -> np.ndarray:
+        # explicit products instead of a BLAS call: bit-identical everywhere
+        return c[:, 0] * n[0] + c[:, 1] * n[1] + c[:, 2] * n[2]
 
     def _clear_to_bin(self, j: int) -> None:
         """Clear every voxel in bins above j (bins the face has passed)."""
@@ -202,13 +208,10 @@ class VoxelSolid:
         return cuts
 
     def _reach(self) -> float:
-        """Upper bound (mm) of |p| over the material: no leading face in any
-        orientation lies beyond it."""
-        c = self.centres[self.alive]
-        if not len(c):
-            return 0.0
-        r2 = (c.astype(np.float64) ** 2).sum(axis=1).max()
-        return float(math.sqrt(r2)) + self.h * math.sqrt(3) / 2
+        """Upper bound (mm) of |p| over the initial material: no leading face
+        in any orientation lies beyond it (grinding only shrinks the part)."""
+        r2 = float((self.centres ** 2).sum(axis=1).max())
+        return math.sqrt(r2) + self.h * math.sqrt(3) / 2
 
     def _clear_profile(self, keep_normal: bool = False) -> None:
         if not keep_normal:
