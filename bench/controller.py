@@ -4,8 +4,9 @@ misses, beside an empty paced loop measured in the same run.
 Both run on the wall clock against the simulated cell (router and simhw as
 their own processes, as deployed):
 
-1. empty: this process runs ``shared.realtime.Pacer`` at the control period
-   with no work for ``--seconds``: the misses the machine causes by itself.
+1. empty: a child process runs ``shared.realtime.Pacer`` at the control
+   period with no work for ``--seconds``: the misses the machine causes by
+   itself.
 2. controller: ``decompgrind run controller`` (wall clock) drives a
    demonstration segment on WP-T1 (the bilateral law with the simulated
    demonstrator, ctl/state at 1 kHz) for ``--seconds``; its once-a-second
@@ -19,7 +20,9 @@ Compute percentiles over the run: p50 = median of the windows' p50, p99 =
 the worst window's p99, max = the worst window's max. Miss rates are misses
 per cycle; ``miss_ratio`` = controller / empty, each rate floored at one
 miss per run so that the ratio is defined when a loop had none.
-Goal: compute p99 <= 150 us, miss_ratio <= 1.5.
+Goal: compute p99 <= 150 us, miss_ratio <= 1.5. ``--fifo P`` runs both
+loops under SCHED_FIFO priority P (root or CAP_SYS_NICE; both processes
+get the same).
 """
 from __future__ import annotations
 
@@ -38,7 +41,10 @@ from decompgrind.shared.runtime import query
 CELL = "bench"
 
 
-def empty_loop(seconds: float, period: float) -> dict:
+def empty_loop(seconds: float, period: float, fifo: int = 0) -> dict:
+    got = realtime.prepare(fifo_priority=fifo)
+    if fifo and not got["fifo"]:
+        raise RuntimeError(f"SCHED_FIFO {fifo} refused (needs root or CAP_SYS_NICE)")
     pacer = realtime.Pacer(period)
     late = []
     end = time.perf_counter() + seconds
@@ -57,9 +63,19 @@ def wait_alive(session, service: str, timeout: float = 60.0) -> None:
     raise RuntimeError(f"{service} did not come up within {timeout} s")
 
 
-def controller_run(cell: ProcessSet, session, seconds: float, period: float) -> dict:
+def empty_loop_process(seconds: float, period: float, fifo: int) -> dict:
+    out = subprocess.run([sys.executable, "-m", "decompgrind.bench.controller", "--empty-loop",
+                          "--seconds", str(seconds), "--period", str(period), "--fifo", str(fifo)],
+                         capture_output=True, text=True, timeout=seconds + 60)
+    if out.returncode != 0:
+        raise RuntimeError(f"empty loop failed: {out.stderr[-2000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def controller_run(cell: ProcessSet, session, seconds: float, period: float, fifo: int) -> dict:
     cmd = [str(BIN), "run", "controller", "--cell", CELL, "--clock", "wall",
-           "--set", f'zenoh.connect=["{cell.endpoint}"]', "--set", f"controller.period_s={period}"]
+           "--set", f'zenoh.connect=["{cell.endpoint}"]', "--set", f"controller.period_s={period}",
+           "--set", f"controller.realtime.fifo_priority={fifo}"]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     windows: list[dict] = []
     lock = threading.Lock()
@@ -110,14 +126,14 @@ def controller_run(cell: ProcessSet, session, seconds: float, period: float) -> 
     }
 
 
-def measure(seconds: float, period: float) -> dict:
+def measure(seconds: float, period: float, fifo: int = 0) -> dict:
     with ProcessSet(["simhw"], cell=CELL, clock="wall") as cell:
         with cell.session() as session:
-            empty = empty_loop(seconds, period)
-            ctl = controller_run(cell, session, seconds, period)
+            empty = empty_loop_process(seconds, period, fifo)
+            ctl = controller_run(cell, session, seconds, period, fifo)
     floor_c, floor_e = 1.0 / ctl["cycles"], 1.0 / empty["cycles"]
     return {
-        "period_s": period, "seconds": seconds,
+        "period_s": period, "seconds": seconds, "fifo_priority": fifo,
         "compute_us": ctl["compute_us"], "cpu_us": ctl["cpu_us"], "lateness_us": ctl["lateness_us"],
         "miss_rate": ctl["miss_rate"], "empty_miss_rate": empty["miss_rate"],
         "miss_ratio": max(ctl["miss_rate"], floor_c) / max(empty["miss_rate"], floor_e),
@@ -133,13 +149,19 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--seconds", type=float, default=10.0, help="length of each of the two runs")
     parser.add_argument("--period", type=float, default=0.001, help="control period (s)")
+    parser.add_argument("--fifo", type=int, default=0, help="SCHED_FIFO priority for both loops (0: off)")
+    parser.add_argument("--empty-loop", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
-    r = measure(args.seconds, args.period)
+    if args.empty_loop:
+        print(json.dumps(empty_loop(args.seconds, args.period, args.fifo)))
+        return 0
+    r = measure(args.seconds, args.period, args.fifo)
     if args.json:
         print(json.dumps(r))
         return 0
     c, u, l, e = r["compute_us"], r["cpu_us"], r["lateness_us"], r["empty_lateness_us"]
-    print(f"controller loop at {1 / r['period_s']:.0f} Hz, {r['seconds']:.0f} s each (demonstration on WP-T1, wall clock)")
+    rt = f", SCHED_FIFO {r['fifo_priority']}" if r["fifo_priority"] else ""
+    print(f"controller loop at {1 / r['period_s']:.0f} Hz, {r['seconds']:.0f} s each (demonstration on WP-T1, wall clock{rt})")
     print(f"  compute:      p50 {c['p50']:.0f} us  p99 {c['p99']:.0f} us  max {c['max']:.0f} us   (goal p99 <= 150 us)")
     print(f"  CPU of it:    p50 {u['p50']:.0f} us  p99 {u['p99']:.0f} us  max {u['max']:.0f} us   (the same, minus preemption)")
     print(f"  wake-up late: p50 {l['p50']:.0f} us  p99 {l['p99']:.0f} us  max {l['max']:.0f} us")
