@@ -102,7 +102,7 @@ def test_bad_commands_are_counted_and_ignored(start_service, zsession):
         sub.undeclare()
 
 
-def test_reset_and_capture(start_service, zsession):
+def test_reset_and_capture(start_service, zsession, tmp_path):
     start_service("simhw", "--clock", "lockstep")
     reply = zquery(zsession, f"{CELL}/hw/reset", {"workpiece": "WP-E1", "seed": 3})
     assert reply["ok"] and reply["workpiece"] == "WP-E1" and reply["t"] == 0.0
@@ -118,7 +118,13 @@ def test_reset_and_capture(start_service, zsession):
     assert st2["sim_time_s"] == pytest.approx(cap["dwell_s"]) and st2["tick"] == 0
     with pytest.raises(QueryFailed, match="no such workpiece"):
         zquery(zsession, f"{CELL}/hw/reset", {"workpiece": "WP-NOPE", "seed": 0})
-    assert status(zsession)["workpiece"] == "WP-E1"
+    huge = tmp_path / "huge.toml"
+    huge.write_text('name = "huge"\ndensity = 0.3\n[initial]\nshape = "box"\nsize_mm = [1000, 1000, 1000]\n'
+                    '[target]\nplanes = [[1, 0, 0, 500]]\n')
+    with pytest.raises(QueryFailed, match="max_voxels"):
+        zquery(zsession, f"{CELL}/hw/reset", {"workpiece": str(huge), "seed": 0})
+    st3 = status(zsession)
+    assert st3["workpiece"] == "WP-E1" and st3["rejected"]["hw/reset"] == 2
 
 
 def test_wall_clock_brakes_on_a_stale_command_stream(start_service, zsession):

@@ -66,11 +66,13 @@ class Cell:
     # -- lifecycle -----------------------------------------------------------
     def reset(self, workpiece: Workpiece, seed: int) -> None:
         """Load a fresh solid, put both arms at rest at the safe pose, reseed,
-        clear the e-stop; tick 0 at t = 0."""
-        self.workpiece = workpiece
+        clear the e-stop; tick 0 at t = 0. A workpiece the solid cannot be
+        built from raises ValueError and changes nothing."""
+        sc = self.cfg["solid"]
+        solid = VoxelSolid(workpiece, sc["voxel_mm"], sc["bin_mm"], sc["max_voxels"])
+        material = Material(self.cfg["material"], self.cfg["belt"], workpiece.density)
+        self.workpiece, self.solid, self.material = workpiece, solid, material
         self.seed = int(seed)
-        self.solid = VoxelSolid(workpiece, self.cfg["solid"]["voxel_mm"], self.cfg["solid"]["bin_mm"])
-        self.material = Material(self.cfg["material"], self.cfg["belt"], workpiece.density)
         self.k_e, self.c_e = self.material.stiffness, self.material.damping
         self._depth_rate = 0.0
         self.noise = NoiseStream([self.seed, 0], NOISE_PER_TICK)

@@ -47,10 +47,9 @@ class SimHW:
         self.lockstep = node.clock == "lockstep"
         self.lock = threading.Lock()
         try:
-            wp = workpieces.load(self.cfg["workpiece"])
-        except workpieces.WorkpieceError as exc:
+            self.cell = Cell(self.cfg, workpieces.load(self.cfg["workpiece"]), node.settings["seed"])
+        except (workpieces.WorkpieceError, ValueError) as exc:
             raise SettingsError(f"simhw.workpiece: {exc}") from None
-        self.cell = Cell(self.cfg, wp, node.settings["seed"])
         self.pubs = (node.publisher("hw/leader/state"), node.publisher("hw/follower/state"),
                      node.publisher("hw/operator"))
         # wall: latest (command, receive time) per arm; lockstep: this tick's commands
@@ -98,7 +97,10 @@ class SimHW:
         except workpieces.WorkpieceError as exc:
             raise ReplyError(str(exc)) from None
         with self.lock:
-            self.cell.reset(wp, req["seed"])
+            try:
+                self.cell.reset(wp, req["seed"])
+            except ValueError as exc:      # a part the solid cannot hold: nothing changed
+                raise ReplyError(str(exc)) from None
             self.pending = [None, None]
             self.latest = [None, None]
             self.publish(self.cell.states)

@@ -44,6 +44,7 @@ DEFAULTS = {
     "solid": {
         "voxel_mm": 0.25,          # voxel edge
         "bin_mm": 0.05,            # area-profile bin along the plane normal
+        "max_voxels": 4000000,     # bounding grid limit: a bigger part is refused, not swapped to death
     },
     "sensor": {
         "station_m": [-0.20, 0.0, 0.0],    # follower position (origin of P) during the viewpoint tour

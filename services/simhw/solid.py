@@ -27,7 +27,8 @@ from decompgrind.shared.workpiece import Workpiece
 
 
 class VoxelSolid:
-    def __init__(self, workpiece: Workpiece, voxel_mm: float = 0.25, bin_mm: float = 0.05):
+    def __init__(self, workpiece: Workpiece, voxel_mm: float = 0.25, bin_mm: float = 0.05,
+                 max_voxels: int = 4_000_000):
         if voxel_mm <= 0 or bin_mm <= 0:
             raise ValueError(f"solid: voxel_mm ({voxel_mm}) and bin_mm ({bin_mm}) must be positive")
         self.workpiece = workpiece
@@ -37,6 +38,11 @@ class VoxelSolid:
         lo, hi = workpiece.bounds()
         self.origin = np.asarray(lo, dtype=float)
         self.shape = tuple(int(math.ceil((hi[i] - lo[i]) / self.h - 1e-9)) for i in range(3))
+        cells = math.prod(self.shape)
+        if cells > max_voxels:
+            raise ValueError(f"{workpiece.path}: a {self.shape[0]} x {self.shape[1]} x {self.shape[2]} grid of "
+                             f"{voxel_mm} mm voxels is over simhw.solid.max_voxels ({max_voxels}); "
+                             "use coarser voxels for a part this big")
         axes = [self.origin[i] + (np.arange(self.shape[i]) + 0.5) * self.h for i in range(3)]
         grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
         inside = workpiece.inside_initial(grid)
