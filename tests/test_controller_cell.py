@@ -18,7 +18,7 @@ import pytest
 import zenoh
 
 from conftest import REPO, zquery
-from decompgrind.services.controller import law
+from decompgrind.services.controller import law, safety
 from decompgrind.services.controller.modes import rotation_angle
 from decompgrind.services.controller.settings import DEFAULTS
 from decompgrind.shared import codec
@@ -72,6 +72,8 @@ class Tap:
     def close(self) -> None:
         for sub in self.subs:
             sub.undeclare()
+        unknown = set(self.kinds()) - set(safety.EVENT_KINDS)
+        assert not unknown, f"ctl/event kinds not in safety.EVENT_KINDS: {unknown}"
 
 
 @pytest.fixture

@@ -39,6 +39,7 @@ class Cell:
         self.operator = operator or (lambda t, leader: (0.0, 0.0))
         self.t = 0.0
         self.seq = 0
+        self.stopped = False          # the arms report a protective stop
 
     def contact(self):
         pen = self.pose[1][0] + self.face_mm * 1e-3
@@ -54,6 +55,7 @@ class Cell:
         leader = out[0]
         leader.f = tuple(self.operator(self.t, leader))
         out[1].f = (-fn, ft)
+        out[0].stopped = out[1].stopped = self.stopped
         return out[0], out[1]
 
     def step(self, cmds: modes.Commands):
@@ -404,6 +406,31 @@ def test_estop_brakes_latches_and_releases():
     assert sup.start_segment(request("speed"), cell.t, leader, follower) is None
 
 
+def test_arms_stopped_by_the_estop_before_its_message_still_end_with_estop():
+    cfg = settings()
+    cell = Cell((-0.022, 0.0, 0.0, 0.0, 0.0, 0.0), face_mm=20.0, removal=0.25)
+    sup = supervisor.Supervisor(cfg, "lockstep")
+    leader, follower = cell.arms()
+    sup.start_segment(request("speed", speed_mm_s=1.0), cell.t, leader, follower)
+
+    def stop_then_estop(sup, cell, leader, follower):
+        if cell.t >= 1.0:
+            cell.stopped = True                 # the arms stop first (simhw got the e-stop first) ...
+        if abs(cell.t - 1.02) < DT / 2:
+            sup.estop("button")                 # ... and the message reaches the controller 20 ms later
+    reply, cycles = run_supervisor(sup, cell, 10.0, stop_then_estop)
+    assert reply["reason"] == "estop"
+    kinds = [e.kind for _, _, _, c in cycles for e in c.events]
+    assert kinds.index("fault") < kinds.index("estop")
+    # a stop that is not an e-stop stays a fault
+    cell = Cell((-0.022, 0.0, 0.0, 0.0, 0.0, 0.0), face_mm=20.0, removal=0.25)
+    sup = supervisor.Supervisor(cfg, "lockstep")
+    leader, follower = cell.arms()
+    sup.start_segment(request("speed", speed_mm_s=1.0), cell.t, leader, follower)
+    reply, _ = run_supervisor(sup, cell, 10.0, lambda sup, cell, l, f: setattr(cell, "stopped", cell.t >= 1.0))
+    assert reply["reason"] == "fault"
+
+
 def test_busy_and_out_of_workspace_requests_are_refused():
     cfg = settings()
     cell = Cell((-0.03, 0.0, 0.0, 0.0, 0.0, 0.0))
@@ -416,3 +443,16 @@ def test_busy_and_out_of_workspace_requests_are_refused():
         sup.start_segment(request("speed"), 0.0, leader, follower)
     reply, _ = run_supervisor(sup, cell, 10.0)
     assert reply == {"ok": True, "reason": "reached", "t": pytest.approx(reply["t"])}
+
+
+def test_settings_the_loop_cannot_run_with_are_refused():
+    from decompgrind.services.controller.service import check_settings
+    from decompgrind.shared.settings import SettingsError
+    check_settings(settings())
+    for field, value in (("kp", [360.0]), ("inertia_kg", [2.0, -1.0]), ("period_s", 0.0), ("ft_limit_n", math.nan)):
+        with pytest.raises(SettingsError, match=field):
+            check_settings(settings(**{field: value}))
+    bad = settings()
+    bad["limits"]["follower_workspace_min_m"] = [0.1, -0.2, -0.2]
+    with pytest.raises(SettingsError, match="workspace"):
+        check_settings(bad)

@@ -37,6 +37,17 @@ def contact_offset_mm(pose: Sequence[float]) -> float:
     return -pose[0] / MM
 
 
+def braked(cfg: dict, elapsed: float, leader: Arm, follower: Arm) -> bool:
+    """A brake is over when both arms are at rest, but not before
+    ``brake_min_s`` (an arm stopped by the e-stop itself can be at rest
+    before the e-stop message arrives here; the job's reason must still say
+    estop), and at the latest after ``brake_timeout_s``."""
+    if elapsed >= cfg["brake_timeout_s"]:
+        return True
+    rest = cfg["rest_speed_mm_s"] * MM
+    return elapsed >= cfg["brake_min_s"] and all(abs(v) < rest for v in follower.dx + leader.dx)
+
+
 class SurfaceReached:
     """bi_error along X: reached (or passed) for more than ``steps`` steps."""
 
@@ -197,6 +208,10 @@ class SegmentRun:
         """Stop grinding now: estop brakes, a lost or stale policy holds first,
         everything else retracts at once."""
         if self.reason is not None:
+            if reason == "estop" and self.reason == "fault" and self.phase == "brake":
+                # the arms stopped on the e-stop before its message reached us
+                self.reason, self.detail = reason, detail
+                return [Event(reason, detail)]
             return []
         self.reason, self.detail = reason, detail
         events = [Event(reason, detail)]
@@ -266,11 +281,8 @@ class SegmentRun:
         elif self.phase == "retract" and t - self.t_phase > self.cfg["move"]["default_timeout_s"]:
             self.detail = (self.detail + "; " if self.detail else "") + "retract timed out"
             self.phase = "done"
-        elif self.phase == "brake":
-            rest = self.cfg["rest_speed_mm_s"] * MM
-            at_rest = all(abs(v) < rest for v in f.dx + l.dx)
-            if at_rest or t - self.t_phase >= self.cfg["brake_timeout_s"]:
-                self.phase = "done"
+        elif self.phase == "brake" and braked(self.cfg, t - self.t_phase, l, f):
+            self.phase = "done"
         if self.phase == "done":
             reply = self.make_reply()
             events.append(Event("segment_ended", f"reason={self.reason}"))
@@ -313,6 +325,9 @@ class MoveRun:
 
     def end(self, t: float, reason: str, leader: Arm, follower: Arm, detail: str = "") -> list[Event]:
         if self.reason is not None:
+            if reason == "estop" and self.reason == "fault" and self.phase == "brake":
+                self.reason = reason
+                return [Event(reason, detail)]
             return []
         self.reason = reason
         self.t_phase = t
@@ -343,10 +358,8 @@ class MoveRun:
             self.reason, self.phase = "reached", "done"
         elif self.phase == "retract" and (self.mode.done or t - self.t_phase > self.cfg["move"]["default_timeout_s"]):
             self.phase = "done"
-        elif self.phase == "brake":
-            rest = self.cfg["rest_speed_mm_s"] * MM
-            if all(abs(v) < rest for v in f.dx + l.dx) or t - self.t_phase >= self.cfg["brake_timeout_s"]:
-                self.phase = "done"
+        elif self.phase == "brake" and braked(self.cfg, t - self.t_phase, l, f):
+            self.phase = "done"
         elif self.phase == "hold":
             self.phase = "done"
         if self.phase == "done":

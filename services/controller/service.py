@@ -184,7 +184,6 @@ class Controller:
         self.last_t = -math.inf
         self.t_cell = 0.0
         self.armed = False
-        self.replies = {"segment": 0, "move": 0}
         self.events_published = 0
         self.pacer: realtime.Pacer | None = None
         self._last_fault = ""
@@ -233,6 +232,7 @@ class Controller:
 
     # -- loop helpers ----------------------------------------------------------------
     def event(self, kind: str, detail: str = "", segment: str | None = None) -> None:
+        """Publish on ctl/event (kinds: safety.EVENT_KINDS)."""
         msg = {"t": self.t_cell, "kind": kind, "detail": detail}
         if segment:
             msg["segment"] = segment
@@ -245,22 +245,14 @@ class Controller:
             return
         pending.reply, pending.error = reply, error
         pending.done.set()
-        self.replies[kind] += 1
 
     def take_inputs(self, leader: Arm | None, follower: Arm | None) -> None:
         """E-stops first, then requests (started against the latest states)."""
-        while True:
-            try:
-                reason = self.estops.get_nowait()
-            except queue.Empty:
-                break
-            for e in self.sup.estop(reason):
+        while not self.estops.empty():
+            for e in self.sup.estop(self.estops.get_nowait()):
                 self.event(e.kind, e.detail)
-        while True:
-            try:
-                pending = self.requests.get_nowait()
-            except queue.Empty:
-                break
+        while not self.requests.empty():
+            pending = self.requests.get_nowait()
             if follower is None:
                 pending.error = "no arm states yet: is the arm backend (simhw) running?"
                 pending.done.set()

@@ -44,8 +44,11 @@ DEFAULTS = {
     "retract_mm": 5.0,
     # Gamma_sur^-1: leading face this far before the belt at the approach pose.
     "clearance_mm": 2.0,
-    # Estop: both arms brake; the reply waits until they are at rest (or this long).
+    # Estop: both arms brake; the reply waits until they are at rest (or this long),
+    # but at least brake_min_s (cell time), in which a later e-stop message
+    # still names the reason.
     "brake_timeout_s": 0.5,
+    "brake_min_s": 0.05,
     "rest_speed_mm_s": 0.5,
     "move": {
         "speed_mm_s": 20.0,          # translation speed of the reference

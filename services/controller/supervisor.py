@@ -167,12 +167,6 @@ class Supervisor:
             events.append(Event("command_replaced", problem))
         self._replacing = problem is not None
 
-    def abort(self, reason: str, t: float, leader: Arm, follower: Arm, detail: str = "") -> list[Event]:
-        """End the running job from outside (peer lost); its reply comes on a later step."""
-        if self.job is None:
-            return []
-        return self.job.end(t, reason, leader, follower, detail)
-
     def abandon(self, reason: str, t: float) -> tuple[str | None, dict | None]:
         """The arms are gone or were reset under the job: finish it without
         stepping it. Returns (kind, reply), (None, None) when idle."""
