@@ -1,0 +1,1 @@
+"""gcsp: global cutting-surface planning (MPC over cutting planes)."""

@@ -1,0 +1,1 @@
+"""vision: multi-view point cloud in the workpiece frame P, filtered."""

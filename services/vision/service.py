@@ -1,0 +1,117 @@
+"""`decompgrind run vision`: one observation per vision/observe query.
+
+vision/observe {views?, workpiece?}: for each viewpoint of the tour the
+source captures a view (simulated cell: ctl/move, then hw/sensor/capture);
+the views are fused and filtered in P (fusion.py), published on vision/cloud
+{t, id, points, frame "P", views}, kept as the latest cloud, and the reply is
+{id, n, compute_s, tour_s, t}. ``workpiece`` (a shipped name or a TOML
+path; default the ``vision.workpiece`` setting) gives the crop bounds.
+tour_s is the observation's motion and capture time: in lockstep the cell
+time from the first capture to the end of the last (the captures charge
+their dwell), on the wall clock the elapsed time of the whole tour;
+compute_s is the wall time of fusion and filtering.
+
+A failed move or capture, or an observation left with no points, gets an
+error reply that says why; the service keeps serving. Observations run one
+at a time.
+"""
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+import numpy as np
+
+from decompgrind.shared import workpiece as workpieces
+from decompgrind.shared.runtime import Node, ReplyError
+from decompgrind.shared.settings import SettingsError
+
+from .fusion import FusionConfig, Fused, fuse
+from .sources import FileSource, SimSource, Source, SourceError, capture_tour
+
+log = logging.getLogger("decompgrind.vision")
+
+
+def make_source(node: Node, cfg: dict) -> Source:
+    if cfg["source"] == "sim":
+        return SimSource(node, cfg)
+    if cfg["source"] == "files":
+        if not cfg["files_dir"]:
+            raise SettingsError("vision.files_dir: required when vision.source = files")
+        try:
+            return FileSource(cfg["files_dir"])
+        except SourceError as exc:
+            raise SettingsError(f"vision.files_dir: {exc}") from None
+    raise SettingsError(f"vision.source: {cfg['source']!r} is not one of sim, files")
+
+
+class Vision:
+    def __init__(self, node: Node):
+        self.node, self.cfg = node, node.cfg
+        self.source = make_source(node, self.cfg)
+        FusionConfig.from_settings(self.cfg, None)   # refuse bad filter settings at start
+        self.cloud_pub = node.publisher("vision/cloud")
+        self.lock = threading.Lock()
+        self.observations = 0
+        self.failed = 0
+        self.latest: dict | None = None      # the last published cloud message
+        self.last_counts: dict = {}
+        self._bounds: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+
+    def bounds(self, name: str) -> tuple[np.ndarray, np.ndarray] | None:
+        if not name:
+            return None
+        if name not in self._bounds:
+            try:
+                self._bounds[name] = workpieces.load(name).bounds()
+            except workpieces.WorkpieceError as exc:
+                raise ReplyError(f"vision/observe: workpiece: {exc}") from None
+        return self._bounds[name]
+
+    def observe(self, req: dict) -> dict:
+        name = req.get("workpiece") or self.cfg["workpiece"]
+        if not isinstance(name, str):
+            raise ReplyError("vision/observe: workpiece: expected a name or a path")
+        fusion_cfg = FusionConfig.from_settings(self.cfg, self.bounds(name))
+        n = req.get("views") or self.cfg["views"] or None
+        with self.lock:
+            started = time.monotonic()
+            try:
+                views = capture_tour(self.source, n)
+            except SourceError as exc:
+                self.failed += 1
+                raise ReplyError(f"vision/observe: {exc}") from None
+            fused: Fused = fuse(views, fusion_cfg)
+            self.last_counts = fused.counts
+            if len(fused.points) == 0:
+                self.failed += 1
+                raise ReplyError(f"vision/observe: no points left after filtering ({fused.counts})")
+            t_end = max(v.t for v in views)
+            if self.node.clock == "lockstep":   # cell time: the captures charge their dwell
+                tour_s = t_end - min(v.t - v.dwell_s for v in views)
+            else:                               # wall: what the tour really took
+                tour_s = time.monotonic() - started - fused.compute_s
+            self.observations += 1
+            cloud_id = f"obs{self.observations:04d}-t{t_end:.3f}"
+            msg = {"t": t_end, "id": cloud_id, "points": fused.points, "frame": "P", "views": len(views)}
+            self.cloud_pub.put(msg)
+            self.latest = msg
+        log.info("observation %s: %d views, %d points, fusion %.3f s, tour %.1f s (cell)",
+                 cloud_id, len(views), len(fused.points), fused.compute_s, tour_s)
+        return {"id": cloud_id, "n": int(len(fused.points)), "compute_s": float(fused.compute_s),
+                "tour_s": float(max(tour_s, 0.0)), "t": float(t_end), "views": len(views),
+                "counts": {k: int(v) for k, v in fused.counts.items()}}
+
+    def status(self) -> dict:
+        return {"observations": self.observations, "failed": self.failed, "source": self.cfg["source"],
+                "latest": None if self.latest is None else {"id": self.latest["id"], "n": len(self.latest["points"])},
+                "last_counts": self.last_counts}
+
+
+def run(node: Node) -> None:
+    vision = Vision(node)
+    node.serve("vision/observe", vision.observe)
+    node.status_extra = vision.status
+    node.announce()
+    node.wait()
