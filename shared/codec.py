@@ -39,7 +39,8 @@ def _default(obj: Any) -> Any:
         if not arr.flags.c_contiguous:
             arr = np.ascontiguousarray(arr)
         header = msgpack.packb([arr.dtype.str, list(arr.shape)])
-        return msgpack.ExtType(ND_EXT, header + memoryview(arr).cast("B"))
+        # an empty array has no buffer to cast (memoryview refuses zeros in the shape)
+        return msgpack.ExtType(ND_EXT, header + (memoryview(arr).cast("B") if arr.size else b""))
     if isinstance(obj, np.generic):
         return obj.item()
     if isinstance(obj, tuple):

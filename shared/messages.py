@@ -219,7 +219,8 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "dwell_s": num(0.0, 1e4),     # cell time the view took (motion + exposure)
     },
     # vision
-    "ObserveRequest": {"views": Optional(integer(1, 64))},
+    "ObserveRequest": {"views": Optional(integer(1, 64)),
+                       "workpiece": Optional(text(max_len=4096))},   # crop bounds: shipped name or TOML path
     "ObserveReply": {"id": text(), "n": integer(0), "compute_s": num(0.0), "tour_s": num(0.0), "t": T},
     "Cloud": {"t": T, "id": text(), "points": array(3, ("<f4",)), "frame": text(), "views": integer(0)},
     # gcsp
