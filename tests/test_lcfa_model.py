@@ -10,10 +10,10 @@ from decompgrind.services.lcfa.model import Architecture, CheckpointError, LCFAN
 from decompgrind.services.lcfa.step import FusedStep, TorchStep, make_step
 
 
-def random_norm(seed: int = 0) -> Normalization:
+def random_norm(seed: int = 0, skip=(1.0, 0.0, 1.0, 0.0, -1.0, -1.0)) -> Normalization:
     rng = np.random.default_rng(seed)
     return Normalization(in_mean=rng.normal(size=6), in_std=rng.uniform(0.5, 2, 6), out_mean=rng.normal(size=6),
-                         out_std=rng.uniform(0.5, 2, 6), zl_std=rng.uniform(0.5, 2, 6))
+                         out_std=rng.uniform(0.5, 2, 6), zl_std=rng.uniform(0.5, 2, 6), skip=np.array(skip))
 
 
 def reference(net: LCFANet, norm: Normalization, zs: np.ndarray) -> np.ndarray:
@@ -22,7 +22,7 @@ def reference(net: LCFANet, norm: Normalization, zs: np.ndarray) -> np.ndarray:
     ref.load_state_dict({k: v.double() for k, v in net.state_dict().items()})
     with torch.no_grad():
         out, _ = ref(torch.as_tensor((zs - norm.in_mean) / norm.in_std)[None])
-    return model.predict_zl(out[0].numpy(), zs, norm, net.arch.residual)
+    return model.predict_zl(out[0].numpy(), zs, norm)
 
 
 @pytest.mark.parametrize("hidden,layers,residual", [(512, 4, True), (32, 2, False)])
@@ -32,7 +32,7 @@ def test_fused_step_matches_nn_lstm(hidden, layers, residual):
     with torch.no_grad():   # trained-like gates: larger weights than the default init saturate some units
         for p in net.parameters():
             p.mul_(3.0)
-    norm = random_norm(hidden)
+    norm = random_norm(hidden) if residual else random_norm(hidden, skip=np.zeros(6))
     rng = np.random.default_rng(1)
     zs = norm.in_mean + norm.in_std * rng.normal(size=(120, 6))
     ref = reference(net, norm, zs)
@@ -129,3 +129,6 @@ def test_checkpoint_that_does_not_match_its_metadata_fails_clearly(tmp_path):
     bad_norm = _rewrite(good, tmp_path / "bad-norm.pt", normalization={**blob["normalization"], "in_std": [0.0] * 6})
     with pytest.raises(CheckpointError, match=r"bad-norm\.pt: bad metadata: normalization\.in_std must be positive"):
         model.load_checkpoint(bad_norm)
+    bad_skip = _rewrite(good, tmp_path / "bad-skip.pt", normalization={**blob["normalization"], "skip": [0.5] * 6})
+    with pytest.raises(CheckpointError, match=r"bad-skip\.pt: bad metadata: normalization\.skip must hold"):
+        model.load_checkpoint(bad_skip)

@@ -39,10 +39,12 @@ def test_validation_loss_far_below_trivial_predictors(trained):
     _path, result = trained
     # loss units: squared error of each z_l number over its spread, averaged. The mean
     # predictor scores ~1 by construction; the bilateral mirror (z_l = z_f with forces
-    # negated) knows the contact but not the person's delayed reaction to F_T.
+    # negated) knows the contact but not the person's delayed reaction to F_T. Measured
+    # here: about 80x below the mean predictor, 7x below the mirror, 6x below the skip alone.
     assert result["held_out"] and result["val_episodes"] == 1
     assert result["val_loss"] < result["baseline_mean_loss"] / 20, result
     assert result["val_loss"] < result["baseline_mirror_loss"] / 3, result
+    assert result["val_loss"] < result["baseline_skip_loss"] / 3, result   # the network itself, not just the skip
     # the number that matters for the controller: the normal force on the leader (f0), in N
     assert result["val_rmse"][4] < 0.5, result
 

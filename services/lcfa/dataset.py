@@ -3,9 +3,10 @@
 A recording holds the raw channels of docs/architecture.md "Recordings
 (MCAP)": topic = full key (``grind/<cell>/hw/follower/state``), msgpack
 payloads in the shared codec. Episodes are the stretches between
-``seq/episode`` start and end markers (in the recording's log order); a file
-without markers is one episode. Only demonstrations (``method =
-"demonstrate"``) are used: in any other mode the leader is not the person.
+``seq/episode`` start and end markers (in the recording's log order). Only
+demonstrations (``method = "demonstrate"``) are used: in any other mode the
+leader is not the person. A file without them (the recorder's file between
+two episodes, a policy run) is skipped when other files have some.
 
 Each episode's follower and leader streams go through the same
 :class:`~decompgrind.services.lcfa.stream.Decimator` the service uses, which
@@ -36,6 +37,11 @@ _TOPIC = re.compile(r"^grind/([A-Za-z0-9_-]{1,64})/(hw/follower/state|hw/leader/
 
 class DatasetError(ValueError):
     """Recordings that cannot make a training set; the text names the file and the problem."""
+
+
+class NoDemonstration(DatasetError):
+    """A recording without demonstration episodes (the recorder's file between
+    two episodes, a policy run): skipped when others have some."""
 
 
 @dataclass
@@ -82,12 +88,14 @@ class Dataset:
     decimation: int
     train_episodes: list[str]
     val_episodes: list[str]
+    skipped_files: list[str] = field(default_factory=list)
 
     def summary(self) -> dict:
         steps = lambda seqs: int(sum(np.isfinite(s.targets).all(axis=1).sum() for s in seqs))  # noqa: E731
         return {"recordings": len(self.recordings), "train_episodes": len(self.train_episodes),
                 "val_episodes": len(self.val_episodes), "train_sequences": len(self.train),
-                "train_steps": steps(self.train), "val_steps": steps(self.val), "decimation": self.decimation}
+                "train_steps": steps(self.train), "val_steps": steps(self.val), "decimation": self.decimation,
+                "skipped_files": len(self.skipped_files)}
 
 
 def expand(patterns: list[str]) -> list[Path]:
@@ -132,7 +140,7 @@ def _read_rows(reader, cell: str | None, path: Path) -> dict:
         if cell is None and len(cells) > 1:
             raise DatasetError(f"{path}: holds cells {', '.join(cells)}; say which one (--cell)")
         if not topics:
-            raise DatasetError(f"{path}: no follower/leader state channels (grind/<cell>/hw/follower/state); "
+            raise NoDemonstration(f"{path}: no follower/leader state channels (grind/<cell>/hw/follower/state); "
                                "is this a raw DecompGrind recording?")
     rows: dict = {"follower": [], "leader": [], "episode": [], "skipped": {}, "cell": cell}
     for _schema, channel, message in reader.iter_messages(topics=topics, log_time_order=True):
@@ -168,6 +176,12 @@ def _count(table: dict, reason: str) -> None:
 
 def _split_episodes(path: Path, rows: dict) -> Recording:
     cell = rows["cell"] or "<cell>"
+    starts = [msg for _f, _l, msg in rows["episode"] if msg["state"] == "start"]
+    if not starts:
+        raise NoDemonstration(f"{path}: no episodes (no seq/episode markers): not a demonstration recording")
+    if not any(msg["method"] == DEMONSTRATION for msg in starts):
+        methods = sorted({msg["method"] for msg in starts})
+        raise NoDemonstration(f"{path}: no demonstration episodes (method {DEMONSTRATION!r}; found {', '.join(methods)})")
     if not rows["follower"]:
         raise DatasetError(f"{path}: no follower states on grind/{cell}/hw/follower/state")
     if not rows["leader"]:
@@ -178,29 +192,26 @@ def _split_episodes(path: Path, rows: dict) -> Recording:
     l_seq = np.array([s for s, _ in rows["leader"]], dtype=np.int64)
     l_z = np.array([z for _, z in rows["leader"]])
     skipped = dict(rows["skipped"])
-    if not rows["episode"]:
-        spans = [(path.stem, "", 0, len(f_seq), 0, len(l_seq))]
-    else:
-        spans = []
-        open_ep = None
-        for fi, li, msg in rows["episode"]:
-            if msg["state"] == "start":
-                if open_ep is not None:
-                    _count(skipped, "episode started again before it ended")
-                open_ep = (fi, li, msg)
-            elif open_ep is not None and open_ep[2]["id"] == msg["id"]:
-                f0, l0, start = open_ep
-                open_ep = None
-                if start["method"] != DEMONSTRATION:
-                    _count(skipped, f"episodes of method {start['method']!r}")
-                    continue
-                spans.append((start["id"], start["workpiece"], f0, fi, l0, li))
-            else:
-                _count(skipped, "episode end without its start")
-        if open_ep is not None:   # cut short (a crash): keep what was recorded
+    spans = []
+    open_ep = None
+    for fi, li, msg in rows["episode"]:
+        if msg["state"] == "start":
+            if open_ep is not None:
+                _count(skipped, "episode started again before it ended")
+            open_ep = (fi, li, msg)
+        elif open_ep is not None and open_ep[2]["id"] == msg["id"]:
             f0, l0, start = open_ep
-            if start["method"] == DEMONSTRATION:
-                spans.append((start["id"], start["workpiece"], f0, len(f_seq), l0, len(l_seq)))
+            open_ep = None
+            if start["method"] != DEMONSTRATION:
+                _count(skipped, f"episodes of method {start['method']!r}")
+                continue
+            spans.append((start["id"], start["workpiece"], f0, fi, l0, li))
+        else:
+            _count(skipped, "episode end without its start")
+    if open_ep is not None:   # cut short (a crash): keep what was recorded
+        f0, l0, start = open_ep
+        if start["method"] == DEMONSTRATION:
+            spans.append((start["id"], start["workpiece"], f0, len(f_seq), l0, len(l_seq)))
     episodes = []
     for ep_id, workpiece, f0, f1, l0, l1 in spans:
         if f1 - f0 == 0:
@@ -244,7 +255,14 @@ def episode_sequences(ep: Episode, decimation: int, phase: int) -> list[Sequence
 
 def build_dataset(paths: list[Path], decimation: int = 50, phases: int = 1, val_fraction: float = 0.2,
                   seed: int = 0, residual: bool = True, cell: str | None = None) -> Dataset:
-    recordings = [read_recording(p, cell) for p in paths]
+    recordings, not_demonstrations = [], []
+    for p in paths:
+        try:
+            recordings.append(read_recording(p, cell))
+        except NoDemonstration as exc:
+            not_demonstrations.append(str(exc))
+    if not recordings:
+        raise DatasetError("no demonstration episodes in the recordings: " + "; ".join(not_demonstrations[:5]))
     episodes = [ep for rec in recordings for ep in rec.episodes]
     keys = [f"{ep.source.name}#{ep.episode_id}" for ep in episodes]
     if len(set(keys)) != len(keys):
@@ -274,4 +292,4 @@ def build_dataset(paths: list[Path], decimation: int = 50, phases: int = 1, val_
         recordings=[{"path": str(r.path), "sha256": r.sha256, "episodes": len(r.episodes)} for r in recordings],
         decimation=decimation,
         train_episodes=[keys[i] for i in range(len(episodes)) if i not in val_idx],
-        val_episodes=[keys[i] for i in sorted(val_idx)])
+        val_episodes=[keys[i] for i in sorted(val_idx)], skipped_files=not_demonstrations)

@@ -8,9 +8,11 @@ paper, both documented in docs/lcfa.md:
 - the policy is stateful: one 20 Hz tick is one LSTM time step with (h, c)
   carried across ticks, so the n-step window of (window_imitation) is the
   recurrent state (trained with truncated back-propagation over n steps);
-- the linear layer predicts the leader's deviation from the bilateral
-  mirror of the follower (x_l = x_f, F_l = -F_f): a fixed skip connection,
-  no extra parameters, the same least-squares objective on z_l.
+- for the numbers of z_l that the bilateral mirror of the follower explains
+  (x_l = x_f, F_l = -F_f; chosen from the training data: where the residual
+  varies less than the state itself), the linear layer predicts the
+  leader's deviation from the mirror: a fixed skip connection, no extra
+  parameters, the same least-squares objective on z_l.
 
 Checkpoint: ``torch.save`` of a plain dict (tensors and plain values only, so
 it loads with ``weights_only=True``) holding the architecture, weights,
@@ -63,7 +65,7 @@ class Architecture:
     input_size: int = STATE_SIZE
     output_size: int = STATE_SIZE
     kind: str = KIND
-    residual: bool = True        # predict z_l - MIRROR * z_f (see the module doc)
+    residual: bool = True        # skip the bilateral mirror where it explains z_l (see the module doc)
 
     def check(self) -> "Architecture":
         if self.kind != KIND:
@@ -95,24 +97,30 @@ class Architecture:
 @dataclass
 class Normalization:
     """Affine maps around the network: it sees (z_f - in_mean) / in_std and
-    outputs (target - out_mean) / out_std, where target is z_l, or
-    z_l - MIRROR * z_f for a residual architecture. ``zl_std`` scales the
-    loss (least squares on z_l, each number in units of its spread)."""
+    outputs (z_l - skip * z_f - out_mean) / out_std, where ``skip`` is the
+    bilateral mirror (MIRROR) on the numbers it explains and 0 elsewhere.
+    ``zl_std`` scales the loss (least squares on z_l, each number in units of
+    its spread)."""
     in_mean: np.ndarray
     in_std: np.ndarray
     out_mean: np.ndarray
     out_std: np.ndarray
     zl_std: np.ndarray
+    skip: np.ndarray
 
-    FIELDS = ("in_mean", "in_std", "out_mean", "out_std", "zl_std")
+    FIELDS = ("in_mean", "in_std", "out_mean", "out_std", "zl_std", "skip")
 
     @classmethod
     def fit(cls, inputs: np.ndarray, targets: np.ndarray, residual: bool) -> "Normalization":
         """From stacked (N, 6) inputs z_f and targets z_l (rows with NaN targets ignored)."""
         ok = np.isfinite(targets).all(axis=1)
         z_f, z_l = inputs[ok], targets[ok]
-        out = z_l - MIRROR * z_f if residual else z_l
-        return cls(inputs.mean(0), _spread(inputs), out.mean(0), _spread(out), _spread(z_l))
+        skip = np.zeros(STATE_SIZE)
+        if residual:
+            explained = (z_l - MIRROR * z_f).std(0) < z_l.std(0)
+            skip[explained] = MIRROR[explained]
+        out = z_l - skip * z_f
+        return cls(inputs.mean(0), _spread(inputs), out.mean(0), _spread(out), _spread(z_l), skip)
 
     def to_dict(self) -> dict:
         return {name: [float(v) for v in getattr(self, name)] for name in self.FIELDS}
@@ -130,6 +138,8 @@ class Normalization:
                 raise ValueError(f"normalization.{name} must be {STATE_SIZE} finite numbers")
             if name.endswith("std") and (arr <= 0).any():
                 raise ValueError(f"normalization.{name} must be positive")
+            if name == "skip" and not np.isin(arr, (-1.0, 0.0, 1.0)).all():
+                raise ValueError("normalization.skip must hold -1, 0 or 1")
             values[name] = arr
         return cls(**values)
 
@@ -153,15 +163,13 @@ class LCFANet(nn.Module):
         return self.head(y), state
 
 
-def predict_zl(net_out: np.ndarray | torch.Tensor, z_f, norm: Normalization, residual: bool):
+def predict_zl(net_out: np.ndarray | torch.Tensor, z_f, norm: Normalization):
     """Network output (normalised) -> z_l in physical units; works on numpy or torch."""
     if isinstance(net_out, torch.Tensor):
         def t(a):
             return torch.as_tensor(a, dtype=net_out.dtype, device=net_out.device)
-        base = t(MIRROR) * z_f if residual else 0.0
-        return base + t(norm.out_mean) + t(norm.out_std) * net_out
-    base = MIRROR * z_f if residual else 0.0
-    return base + norm.out_mean + norm.out_std * net_out
+        return t(norm.skip) * z_f + t(norm.out_mean) + t(norm.out_std) * net_out
+    return norm.skip * z_f + norm.out_mean + norm.out_std * net_out
 
 
 # --- checkpoint --------------------------------------------------------------

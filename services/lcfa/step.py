@@ -22,8 +22,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from .model import LCFANet, Normalization
-from .stream import MIRROR
+from .model import LCFANet, Normalization, predict_zl
 
 
 class FusedStep:
@@ -53,7 +52,7 @@ class FusedStep:
         b_out = net.head.bias.detach().double().cpu().numpy()
         self.w_out = np.ascontiguousarray(norm.out_std[:, None] * w_out, dtype=np.float32)
         self.b_out = (norm.out_std * b_out + norm.out_mean).astype(np.float64)
-        self.skip = MIRROR.copy() if arch.residual else np.zeros(6)
+        self.skip = norm.skip.copy()
         self.cells = [np.zeros(hidden, dtype=np.float32) for _ in range(layers)]
         self.gates = np.zeros(4 * hidden, dtype=np.float32)
         self.tmp = np.zeros(hidden, dtype=np.float32)
@@ -103,7 +102,6 @@ class TorchStep:
         self.device = torch.device(device)
         self.net = net.to(self.device).eval()
         self.norm = norm
-        self.residual = net.arch.residual
         self.state: tuple[torch.Tensor, torch.Tensor] | None = None
         self._x = torch.zeros(1, 1, 6, device=self.device)
         self._mean = torch.as_tensor(norm.in_mean, dtype=torch.float32, device=self.device)
@@ -117,9 +115,7 @@ class TorchStep:
         self._x.view(6).copy_(torch.from_numpy(np.asarray(z, dtype=np.float32)))
         self._x.sub_(self._mean).mul_(self._inv_std)
         out, self.state = self.net(self._x, self.state)
-        out = out.view(6).double().cpu().numpy()
-        base = MIRROR * z if self.residual else 0.0
-        return base + self.norm.out_mean + self.norm.out_std * out
+        return predict_zl(out.view(6).double().cpu().numpy(), z, self.norm)
 
 
 def resolve_device(setting: str) -> str:

@@ -55,12 +55,13 @@ class TrainResult:
     seconds: float
     history: list[dict] = field(default_factory=list)
     val_rmse: list[float] = field(default_factory=list)   # per number of z_l, physical units
+    val_loss_per_number: list[float] = field(default_factory=list)   # the loss of each number of z_l
 
 
 class Padded:
     """Sequences padded into (B, T, 6) tensors with a mask of valid targets."""
 
-    def __init__(self, seqs: list[Sequence], norm: Normalization, residual: bool, device: torch.device):
+    def __init__(self, seqs: list[Sequence], norm: Normalization, device: torch.device):
         t_max = max(len(s.inputs) for s in seqs)
         n = len(seqs)
         z_f = np.zeros((n, t_max, 6))
@@ -83,12 +84,12 @@ class Padded:
 class Loss:
     """Mean over valid steps of sum_i ((z_l_hat_i - z_l_i) / zl_std_i)^2 / 6."""
 
-    def __init__(self, norm: Normalization, residual: bool, device: torch.device):
-        self.norm, self.residual = norm, residual
+    def __init__(self, norm: Normalization, device: torch.device):
+        self.norm = norm
         self.inv = torch.as_tensor(1.0 / norm.zl_std, dtype=torch.float32, device=device)
 
     def sums(self, net_out, z_f, z_l, mask) -> tuple[torch.Tensor, int]:
-        pred = predict_zl(net_out, z_f, self.norm, self.residual)
+        pred = predict_zl(net_out, z_f, self.norm)
         err = ((pred - z_l) * self.inv) ** 2
         err = err.mean(-1) * mask
         return err.sum(), int(mask.sum())
@@ -103,8 +104,10 @@ def evaluate(net: LCFANet, data: Padded, loss: Loss) -> float:
 
 
 def baseline_losses(ds: Dataset, seqs: list[Sequence]) -> dict[str, float]:
-    """Trivial predictors in the loss's units: the training mean of z_l, and
-    the bilateral mirror of the current follower state (z_l = MIRROR z_f)."""
+    """Trivial predictors in the loss's units: the training mean of z_l; the
+    bilateral mirror of the current follower state (z_l = MIRROR z_f); and
+    the two combined as the network's skip does (mirror on the numbers it
+    explains, training mean elsewhere: the policy with a silent network)."""
     z_f = np.concatenate([s.inputs for s in seqs])
     z_l = np.concatenate([s.targets for s in seqs])
     ok = np.isfinite(z_l).all(axis=1)
@@ -112,7 +115,8 @@ def baseline_losses(ds: Dataset, seqs: list[Sequence]) -> dict[str, float]:
     train_mean = np.concatenate([s.targets for s in ds.train])
     train_mean = train_mean[np.isfinite(train_mean).all(axis=1)].mean(0)
     score = lambda pred: float((((pred - z_l) / ds.norm.zl_std) ** 2).mean())  # noqa: E731
-    return {"mean": score(np.broadcast_to(train_mean, z_l.shape)), "mirror": score(MIRROR * z_f)}
+    return {"mean": score(np.broadcast_to(train_mean, z_l.shape)), "mirror": score(MIRROR * z_f),
+            "skip": score(predict_zl(np.zeros_like(z_f), z_f, ds.norm))}
 
 
 def train_policy(ds: Dataset, arch: Architecture, cfg: TrainConfig,
@@ -133,10 +137,10 @@ def _train(ds: Dataset, arch: Architecture, cfg: TrainConfig, device: torch.devi
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     net = LCFANet(arch).to(device)
-    loss = Loss(ds.norm, arch.residual, device)
-    train = Padded(ds.train, ds.norm, arch.residual, device)
+    loss = Loss(ds.norm, device)
+    train = Padded(ds.train, ds.norm, device)
     val_seqs = ds.val or ds.train   # one episode only: no held-out data, say so in the result
-    val = Padded(val_seqs, ds.norm, arch.residual, device)
+    val = Padded(val_seqs, ds.norm, device)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     best = (math.inf, 0, copy.deepcopy(net.state_dict()))
     history = []
@@ -179,19 +183,21 @@ def _train(ds: Dataset, arch: Architecture, cfg: TrainConfig, device: torch.devi
             break
     net.load_state_dict(best[2])
     net.eval()
-    rmse = _val_rmse(net, val, ds.norm, arch.residual)
+    rmse, per_number = _val_errors(net, val, ds.norm)
     return TrainResult(net=net.cpu(), best_epoch=best[1], epochs_run=epoch, val_loss=best[0],
                        train_loss=history[best[1] - 1]["train_loss"] if best[1] else math.nan,
                        baselines=baseline_losses(ds, val_seqs), stopped_early=epoch < cfg.epochs,
-                       seconds=time.monotonic() - started, history=history, val_rmse=rmse)
+                       seconds=time.monotonic() - started, history=history, val_rmse=rmse,
+                       val_loss_per_number=per_number)
 
 
-def _val_rmse(net: LCFANet, data: Padded, norm: Normalization, residual: bool) -> list[float]:
+def _val_errors(net: LCFANet, data: Padded, norm: Normalization) -> tuple[list[float], list[float]]:
+    """Per number of z_l: RMSE in physical units, and its share of the loss."""
     with torch.no_grad():
         out, _ = net(data.x)
-        pred = predict_zl(out, data.z_f, norm, residual)
-        err = (pred - data.z_l)[data.mask]
-    return [float(v) for v in torch.sqrt((err ** 2).mean(0)).cpu()]
+        err = (predict_zl(out, data.z_f, norm) - data.z_l)[data.mask].double().cpu().numpy()
+    mse = (err ** 2).mean(0)
+    return [float(v) for v in np.sqrt(mse)], [float(v) for v in mse / norm.zl_std ** 2]
 
 
 # --- command line ------------------------------------------------------------
@@ -265,18 +271,22 @@ def main(argv: list[str]) -> int:
     training = {"val_loss": result.val_loss, "train_loss": result.train_loss, "best_epoch": result.best_epoch,
                 "epochs_run": result.epochs_run, "stopped_early": result.stopped_early, "seconds": result.seconds,
                 "baseline_mean_loss": result.baselines["mean"], "baseline_mirror_loss": result.baselines["mirror"],
-                "val_rmse": result.val_rmse, "held_out": bool(ds.val), **info}
+                "baseline_skip_loss": result.baselines["skip"],
+                "val_rmse": result.val_rmse, "val_loss_per_number": result.val_loss_per_number,
+                "skip": [float(v) for v in ds.norm.skip], "held_out": bool(ds.val), **info}
     settings_used = {"decimation": lc["decimation"], "window": tcfg.window, "train": asdict(tcfg),
                      "phases": pick(args.phases, tc["phases"]), "val_fraction": tc["val_fraction"]}
     model_id = save_checkpoint(args.out, result.net, ds.norm, ds.output_lo, ds.output_hi, settings_used,
                                ds.recordings, training)
     out = {"model_id": model_id, "out": str(args.out), "architecture": asdict(arch), **training,
            "val_vs_mean": result.baselines["mean"] / max(result.val_loss, 1e-12),
-           "val_vs_mirror": result.baselines["mirror"] / max(result.val_loss, 1e-12)}
+           "val_vs_mirror": result.baselines["mirror"] / max(result.val_loss, 1e-12),
+           "val_vs_skip": result.baselines["skip"] / max(result.val_loss, 1e-12)}
     if args.json:
         print(json.dumps(out))
     else:
         print(f"saved {args.out} ({model_id}): val loss {result.val_loss:.5f} at epoch {result.best_epoch} "
               f"({out['val_vs_mean']:.0f}x below the mean predictor's {result.baselines['mean']:.4f}, "
-              f"{out['val_vs_mirror']:.1f}x below the bilateral mirror's {result.baselines['mirror']:.4f})")
+              f"{out['val_vs_mirror']:.1f}x below the bilateral mirror's {result.baselines['mirror']:.4f}, "
+              f"{out['val_vs_skip']:.1f}x below the skip alone's {result.baselines['skip']:.4f})")
     return 0
