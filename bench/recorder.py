@@ -316,7 +316,8 @@ def run_step(session: zenoh.Session, pub: Publisher, cell: str, scale: float, wa
             "publisher_limited": sent / publish_s < 0.9 * sent / (ticks * TICK_S / scale)}
 
 
-def measure(scales: list[float], wall_s: float, cell: str = "bench", keep: str | None = None) -> dict:
+def measure(scales: list[float], wall_s: float, cell: str = "bench", keep: str | None = None,
+            recorder_sets: list[str] | None = None) -> dict:
     from decompgrind.services.launcher.procset import client_config, free_port
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     out_dir = Path(keep) if keep else Path(tempfile.mkdtemp(prefix="dg-bench-recorder-"))
@@ -332,7 +333,8 @@ def measure(scales: list[float], wall_s: float, cell: str = "bench", keep: str |
             rec_log = open(out_dir / "recorder.log", "wb")
             recorder = subprocess.Popen([str(BIN), "run", "recorder", "--cell", cell,
                                          "--set", f'zenoh.connect=["{endpoint}"]',
-                                         "--set", f'recorder.dir="{out_dir}"', "--set", "recorder.split_by_episode=false"],
+                                         "--set", f'recorder.dir="{out_dir}"', "--set", "recorder.split_by_episode=false",
+                                         *(a for kv in recorder_sets or [] for a in ("--set", kv))],
                                         stdout=rec_log, stderr=subprocess.STDOUT, start_new_session=True)
             procs.append(recorder)
             _wait_alive(probe, keys.alive(cell, "recorder"), 60, recorder)
@@ -381,6 +383,7 @@ def measure(scales: list[float], wall_s: float, cell: str = "bench", keep: str |
         "file_mb": file_bytes / 1e6,
         "written_messages": final["written"],
         "path": "publisher (peer) -> recorder (peer), router on loopback; raw + Foxglove channels, zstd",
+        "recorder_settings": list(recorder_sets or []),
     }
 
 
@@ -392,9 +395,11 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--scales", default="10,20,40", help="times the nominal rate, tried in order until one fails")
     parser.add_argument("--seconds", type=float, default=3.0, help="wall seconds of publishing per step")
     parser.add_argument("--keep", help="keep the recording in this folder")
+    parser.add_argument("--set", action="append", default=[], metavar="recorder.KEY=VALUE",
+                        help="a recorder setting for this run (repeatable), e.g. recorder.foxglove=false")
     args = parser.parse_args(argv)
     scales = [float(s) for s in args.scales.split(",") if s.strip()]
-    result = measure(scales, args.seconds, keep=args.keep)
+    result = measure(scales, args.seconds, keep=args.keep, recorder_sets=args.set)
     if args.json:
         print(json.dumps(result))
         return 0

@@ -157,11 +157,11 @@ def compile_encoder(first: dict) -> Callable[[dict], bytes] | None:
 
     Built from one message's field names and value types (numbers, strings,
     flags, short numeric lists), it formats the JSON with one %-template: the
-    same document as the generic path, numbers to 15 significant digits. For a message with other
-    fields or types, or with a non-finite number, it raises ShapeMismatch
-    and the caller takes the generic path. Returns None when the message
-    holds anything else (arrays, maps, long lists): such keys always take
-    the generic path."""
+    same document as the generic path, numbers to 15 significant digits.
+    For a message with other fields or types, or with a non-finite number,
+    it raises ShapeMismatch and the caller takes the generic path. Returns
+    None when the message holds anything else (arrays, maps, long lists):
+    such keys always take the generic path."""
     unpack, checks, numbers, pieces, args = [], [], [], [], []
 
     def key(name: str) -> str:
@@ -258,7 +258,7 @@ def _prototype(checker: Any) -> Any:
     if isinstance(checker, messages.Optional):
         checker = checker.checker
     kind = getattr(checker, "__qualname__", "").split(".")[0]
-    if kind in ("num",):
+    if kind == "num":
         return 0.0
     if kind == "integer":
         return 0
