@@ -98,7 +98,7 @@ def status(session) -> dict:
 def test_speed_segment_on_wp_s1_reaches_the_surface(cell, zsession):
     _, tap = cell("WP-S1")
     reply = segment(zsession, id="s1", method="speed", plane=[0.0, 0.0, 19.5], timeout_s=60.0,
-                    lead_mm=20.0, speed_mm_s=0.4)
+                    lead_mm=20.0, speed_mm_s=1.0)
     assert reply["reason"] == "surface_reached" and reply["ok"], reply
     fig = reply["figures"]
     assert 0.3 < fig["removed_depth_mm"] < 0.55
@@ -211,7 +211,7 @@ def test_estop_stops_at_once_and_latches_until_the_cell_is_reset(cell, zsession)
     deadline = time.monotonic() + 10
     while status(zsession)["estop"] and time.monotonic() < deadline:
         time.sleep(0.1)
-    ok = segment(zsession, id="after", method="speed", plane=[0.0, 0.0, 19.8], timeout_s=30.0, lead_mm=20.0, speed_mm_s=0.4)
+    ok = segment(zsession, id="after", method="speed", plane=[0.0, 0.0, 19.8], timeout_s=30.0, lead_mm=20.0, speed_mm_s=1.0)
     assert ok["reason"] == "surface_reached"
     tap.close()
 

@@ -176,9 +176,11 @@ class Controller:
         if "publishes_state" in self.backend.features:
             self.pub_arm_states = (node.publisher("hw/leader/state"), node.publisher("hw/follower/state"))
         self.requests: queue.SimpleQueue[Pending] = queue.SimpleQueue()
+        self.waiting: list[tuple[Pending, float]] = []     # requests that came before any arm state
         self.estops: queue.SimpleQueue[str] = queue.SimpleQueue()
         self.setpoint_cond = threading.Condition()
         self.pending: dict[str, Pending] = {}
+        self.deferred: list[tuple[str, dict]] = []          # lockstep: replies waiting for the next tick
         self.state_every = max(1, int(self.cfg["state_every"]))
         self.cycles = 0
         self.last_t = -math.inf
@@ -252,11 +254,19 @@ class Controller:
             for e in self.sup.estop(self.estops.get_nowait()):
                 self.event(e.kind, e.detail)
         while not self.requests.empty():
-            pending = self.requests.get_nowait()
-            if follower is None:
+            self.waiting.append((self.requests.get_nowait(), time.monotonic() + self.cfg["first_state_wait_s"]))
+        if not self.waiting:
+            return
+        if follower is None:
+            # a request can overtake the first states (e.g. just after hw/reset)
+            now = time.monotonic()
+            for pending, deadline in [w for w in self.waiting if w[1] < now]:
                 pending.error = "no arm states yet: is the arm backend (simhw) running?"
                 pending.done.set()
-                continue
+            self.waiting = [w for w in self.waiting if w[1] >= now]
+            return
+        waiting, self.waiting = self.waiting, []
+        for pending, _ in waiting:
             try:
                 start = self.sup.start_segment if pending.kind == "segment" else self.sup.start_move
                 immediate = start(pending.request, follower.t, leader, follower)
@@ -323,7 +333,13 @@ class Controller:
                 msg["err"] = cyc.err_mm
             self.pub_state.put(msg)
         if cyc.reply is not None:
-            self._finish(cyc.reply_kind, cyc.reply)
+            if self.lockstep:
+                # answered once the tick this last command steps to has come, so
+                # that what the caller does next (a capture, a new job) starts
+                # from that tick and not from a race with it
+                self.deferred.append((cyc.reply_kind, cyc.reply))
+            else:
+                self._finish(cyc.reply_kind, cyc.reply)
         return cyc
 
     def wait_setpoint(self, k: int) -> bool:
@@ -424,6 +440,10 @@ class Controller:
             if pair is not None:
                 leader, follower = self.new_states(pair)
                 unanswered, last_tick_wall = True, wall_now
+            if self.deferred and (pair is not None or wall_now - last_tick_wall > wait_s):
+                for kind, reply in self.deferred:
+                    self._finish(kind, reply)
+                self.deferred.clear()
             self.take_inputs(leader, follower)
             if self.sup.active and follower is not None:
                 if unanswered:

@@ -34,6 +34,8 @@ DEFAULTS = {
     # it stale. Simulated time is frozen while waiting, so this only catches a
     # hung peer; liveliness loss ends the wait at once.
     "lockstep_setpoint_wait_s": 5.0,
+    # A request that comes before the first arm state waits this long (wall) for it.
+    "first_state_wait_s": 5.0,
     # The arms are lost when no state came for this long (wall clock) ...
     "stale_state_s": 0.1,
     # ... or, in lockstep, when the next tick did not come for this long.
