@@ -32,14 +32,13 @@ from array import array
 from dataclasses import dataclass, field
 
 from decompgrind.shared import realtime
-from decompgrind.shared.codec import BadMessage
 from decompgrind.shared.runtime import Node, ReplyError
 from decompgrind.shared.settings import SettingsError
 
 from . import safety
 from .backend import ArmBackend, BackendError, make_backend
 from .modes import Arm, Setpoint
-from .supervisor import RELEASE, Cycle, Refused, Supervisor
+from .supervisor import Cycle, Refused, Supervisor
 
 log = logging.getLogger("decompgrind.controller")
 
