@@ -170,6 +170,18 @@ class Assets:
         done_file.write_text(json.dumps(results, indent=1))
         return results
 
+    def recordings(self, workpiece: str, kind: str) -> list[Path]:
+        """The episode files of a demonstration set (the recorder names each
+        after its episode; the files between episodes hold no demonstration)."""
+        d = self.demo_dir(f"{workpiece}-{kind}")
+        files = []
+        for res in self.demonstrations(workpiece, kind):
+            found = sorted(d.glob(f"*{res['id']}*.mcap"))
+            if not found:
+                raise AssetError(f"{d}: no recording of episode {res['id']}")
+            files += found
+        return files
+
     @staticmethod
     def person_faces(workpiece: str) -> list[list[float]]:
         """The faces in the order a person grinds them (the simulated
@@ -185,13 +197,12 @@ class Assets:
         path = self.model_path(training_set)
         if path.exists() and not retrain:
             return path
-        dirs = []
+        files = []
         for workpiece, kind in SOURCES[training_set]:
-            self.demonstrations(workpiece, kind)
-            dirs.append(self.demo_dir(f"{workpiece}-{kind}"))
+            files += self.recordings(workpiece, kind)
         cmd = [str(BIN), "train", "--out", str(path), "--json", "--quiet", *self.train_args]
-        for d in dirs:
-            cmd += ["--recordings", str(d)]
+        for f in files:
+            cmd += ["--recordings", str(f)]
         self.log(f"[train {training_set}] {' '.join(cmd[1:])}")
         started = time.monotonic()
         proc = subprocess.run(cmd, cwd=REPO_ROOT, capture_output=True, text=True)
@@ -212,7 +223,7 @@ class Assets:
             from decompgrind.services.lcfa.dataset import read_recording
             self.demonstrations(workpiece, "single")
             per_demo = []
-            for path in sorted(self.demo_dir(f"{workpiece}-single").glob("*.mcap")):
+            for path in self.recordings(workpiece, "single"):
                 for ep in read_recording(path).episodes:
                     speed, contact_s = demo_speed_from_states(ep.follower_z)
                     if contact_s > 0:

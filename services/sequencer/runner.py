@@ -55,7 +55,7 @@ class ForceTrace:
 class Cell:
     def __init__(self, *, clock: str = "lockstep", cell: str = "cell0", overrides: list[str] | None = None,
                  config_file: str | None = None, record: bool = False, log_dir: str | Path | None = None,
-                 endpoint: str | None = None, start_timeout_s: float = 180.0):
+                 endpoint: str | None = None, start_timeout_s: float = 180.0, services: list[str] | None = None):
         self.cell, self.clock = cell, clock
         self.overrides = list(overrides or [])
         self.config_file = config_file
@@ -63,6 +63,7 @@ class Cell:
         self.log_dir = log_dir
         self.endpoint = endpoint        # join a running set instead of starting one
         self.start_timeout_s = start_timeout_s
+        self.services = list(services or CELL_SERVICES) + (["recorder"] if record else [])
         self.procset: ProcessSet | None = None
         self.session = None
         self.force = ForceTrace()
@@ -70,8 +71,7 @@ class Cell:
 
     def __enter__(self) -> "Cell":
         if self.endpoint is None:
-            services = CELL_SERVICES + (["recorder"] if self.record else [])
-            self.procset = ProcessSet(services, cell=self.cell, clock=self.clock, overrides=self.overrides,
+            self.procset = ProcessSet(self.services, cell=self.cell, clock=self.clock, overrides=self.overrides,
                                       config_file=self.config_file, log_dir=self.log_dir, restart=False)
             self.procset.start(timeout=self.start_timeout_s)
             self.endpoint = self.procset.endpoint

@@ -241,7 +241,7 @@ class Sequencer:
                 raise ReplyError(str(exc)) from None
             missing = [s for s in self.needed(cfg.method, cfg.protocol) if not self.alive.get(s)]
             if missing:
-                raise ReplyError(f"method {cfg.method.name} needs {', '.join(missing)}, which is not running")
+                raise ReplyError(f"method {cfg.method.name} needs {', '.join(missing)}, which {'is' if len(missing) == 1 else 'are'} not running")
             ports = self.ports
             ports.target = target
             episode = Episode(ports, cfg, target.error)
