@@ -513,7 +513,7 @@ def _pick(n: torch.Tensor, x: torch.Tensor, terms: Terms, i: torch.Tensor):
 
 
 def search(problem: Problem, H: int, seed: int, directions: int, candidates: int, refine_starts: int,
-           population: int, iterations: int) -> tuple[torch.Tensor, torch.Tensor, Terms]:
+           population: int, iterations: int, margin: float) -> tuple[torch.Tensor, torch.Tensor, Terms]:
     cfg = problem.cfg
     gen = torch.Generator().manual_seed(int(seed))
     cand = _candidate_normals(problem, directions)
@@ -532,12 +532,20 @@ def search(problem: Problem, H: int, seed: int, directions: int, candidates: int
     else:
         n, x, terms = _sequences(problem, top_n, H, beam=len(top_n))
     order = torch.argsort(terms.cost)
-    results = [_pick(n, x, terms, order[:1])]
+    candidate = _pick(n, x, terms, order[:1])
+    refined = []
     for r in order[:refine_starts].tolist():
         th, ps = angles_from_normals(n[r])
         depth = x[r] - problem.support(n[r])
-        results.append(_cem(problem, th, ps, depth, cfg["refine_sigma"], population, iterations, gen))
-    return _best(results)
+        refined.append(_cem(problem, th, ps, depth, cfg["refine_sigma"], population, iterations, gen))
+    if not refined:
+        return candidate
+    # A sequence of cuts touching the target along its face normals is the
+    # geometric answer; the refinement replaces it only when clearly better,
+    # not when it fits the observation's noise (docs/gcsp.md).
+    best = _best(refined)
+    keep_if = float(candidate[2].cost[0]) * (1.0 - margin)
+    return best if float(best[2].cost[0]) < keep_if else candidate
 
 
 def normal_t(problem: Problem, v: list[float]) -> torch.Tensor:
@@ -550,7 +558,8 @@ def plan(problem: Problem, horizon: int | None = None, seed: int = 0) -> Plan:
     cfg = problem.cfg
     H = int(horizon or cfg["horizon"])
     n, x, terms = search(problem, H, seed, int(cfg["directions"]), int(cfg["candidates"]),
-                         int(cfg["refine_starts"]), int(cfg["refine_population"]), int(cfg["refine_iterations"]))
+                         int(cfg["refine_starts"]), int(cfg["refine_population"]), int(cfg["refine_iterations"]),
+                         float(cfg["refine_margin"]))
     return _finish(problem, n, x, terms, t0, {"search": "fast"})
 
 
@@ -563,7 +572,7 @@ def reference_plan(problem: Problem, horizon: int | None = None, seed: int = 0, 
     H = int(horizon or cfg["horizon"])
     results = [search(problem, H, seed, scale * int(cfg["directions"]), 3 * int(cfg["candidates"]),
                       4 * int(cfg["refine_starts"]), scale * int(cfg["refine_population"]),
-                      3 * int(cfg["refine_iterations"]))]
+                      3 * int(cfg["refine_iterations"]), margin=0.0)]
     gen = torch.Generator().manual_seed(int(seed) + 1)
     t0r, t1r = (math.radians(v) for v in cfg["theta_range_deg"])
     p0r, p1r = (math.radians(v) for v in cfg["psi_range_deg"])
