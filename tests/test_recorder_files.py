@@ -259,7 +259,8 @@ def test_split_by_duration_and_size(tmp_path):
 
 
 def test_include_exclude_and_bad_payloads(tmp_path):
-    rec = Recorder(options(tmp_path, include=["hw/.*", "seq/.*"], exclude=["hw/.*/command"]), "cell0")
+    rec = Recorder(options(tmp_path, include=["hw/.*", "seq/.*"], exclude=["hw/.*/command"],
+                           foxglove_exclude=["hw/operator"]), "cell0")
     feed(rec, encoded_batches(Traffic(seed=2, cloud_points=0), 20))
     rec.handle("grind/cell0/hw/follower/state", b"\xc1 not msgpack", T0 + 5 * 10**8)
     rec.close()
@@ -267,6 +268,8 @@ def test_include_exclude_and_bad_payloads(tmp_path):
     topics = {c["topic"] for c in info["channels"] if c["encoding"] == "msgpack"}
     assert topics == {"grind/cell0/hw/leader/state", "grind/cell0/hw/follower/state", "grind/cell0/hw/operator"}
     assert rec.counters.undecodable == 1 and rec.counters.excluded > 0
+    assert "/hw/operator" not in {c["topic"] for c in info["channels"]}          # raw only
+    assert "/hw/leader/state" in {c["topic"] for c in info["channels"]}
     raw = [d for t, d, _ in files.iter_raw(rec.closed_files[0]) if t == "grind/cell0/hw/follower/state"]
     assert raw[-1] == b"\xc1 not msgpack"          # kept losslessly, not transcoded
 

@@ -82,7 +82,7 @@ def check_options(cfg: dict) -> dict:
     err = settings_mod.SettingsError
     if cfg["compression"] not in COMPRESSION:
         raise err(f"recorder.compression: {cfg['compression']!r} is not one of {', '.join(COMPRESSION)}")
-    for name in ("include", "exclude"):
+    for name in ("include", "exclude", "foxglove_exclude"):
         for i, pattern in enumerate(cfg[name]):
             if not isinstance(pattern, str):
                 raise err(f"recorder.{name}[{i}]: expected a regular expression string")
@@ -217,6 +217,7 @@ class Recorder:
         self.prefix = _SAFE.sub("_", self.opts["prefix"] or cell)
         self.graph = graph.load()
         self.filter = KeyFilter(self.opts["include"], self.opts["exclude"])
+        self.transcoded = KeyFilter([], self.opts["foxglove_exclude"])
         self.head = keys.key(cell, "")
         # Channels live in the context and outlast files: each new file (a
         # new sink) gets the schemas and channels it uses written into it.
@@ -255,7 +256,8 @@ class Recorder:
                 raw = self.context._create_channel(
                     key, message_encoding="msgpack",
                     schema=foxglove.Schema(name=schema, encoding="", data=b"") if schema else None)
-            tc = transcode.KeyTranscoder(rel, schema, self.opts) if self.opts["foxglove"] else None
+            tc = transcode.KeyTranscoder(rel, schema, self.opts) \
+                if self.opts["foxglove"] and self.transcoded(rel) else None
             route = Route(rel, raw, tc, is_episode=rel == "seq/episode", is_setpoint=rel == "lcfa/setpoint")
         self._routes[key] = route
         return route

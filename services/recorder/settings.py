@@ -9,6 +9,7 @@ DEFAULTS = {
     "exclude": [],
     "raw": True,                  # lossless msgpack channel per key (replay, datasets)
     "foxglove": True,             # transcoded channels Foxglove decodes
+    "foxglove_exclude": [],       # regexes: keys recorded raw only (no Foxglove twin; saves CPU)
     "compression": "zstd",        # zstd | lz4 | none
     "chunk_kb": 4096,             # a chunk closes at this size or at the next flush
     "flush_s": 0.5,               # chunks reach the file at least this often (crash loss bound)

@@ -200,8 +200,8 @@ def compile_encoder(first: dict) -> Callable[[dict], bytes] | None:
             if layout is None and len(value) > FLATTEN_MAX:
                 return None
             elems = [f"{var}_{j}" for j in range(len(value))]
-            checks.append(f"type({var}) is list and len({var}) == {len(value)}")
-            unpack.append(f"({', '.join(elems)},) = {var} if {checks[-1]} else _mismatch()")
+            unpack.append(f"({', '.join(elems)},) = {var} if type({var}) is list and len({var}) == {len(value)} "
+                          f"else _mismatch()")
             formats = [number(e, x) for e, x in zip(elems, value)]
             if layout is not None:
                 pieces.append(key(name) + "{" + ",".join(key(k) + f for k, f in zip(layout, formats)) + "}")
