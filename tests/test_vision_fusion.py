@@ -36,7 +36,7 @@ def test_fused_views_are_the_workpiece_in_its_own_frame(e1_views):
     # every part of the surface is covered, the base face included (closed)
     d2, _ = shape.nearest_sq(truth, pts)
     assert d2.max() < 1.0
-    assert out.counts["closed"] > out.counts["filtered"]
+    assert out.counts["closed"] > out.counts["downsampled"]
     # voxel downsampling: about one point per voxel face of surface
     area = 2 * 22 * 22 + 4 * 20 * 22
     assert out.counts["downsampled"] < 2.5 * area / 0.5 ** 2

@@ -6,17 +6,18 @@ pose at the capture (shared/geometry.py); then, on the union of the views:
 
 1. crop to the workpiece's initial bounds plus a margin (drops the tool,
    the flange and the background a real sensor also sees);
-2. voxel downsampling (one point per ``voxel_mm`` cell, the mean of the
+2. outlier removal: open3d's statistical filter (or the radius filter) on
+   the raw points (``outliers_first = false``: on the voxel means, after 3);
+3. voxel downsampling (one point per ``voxel_mm`` cell, the mean of the
    cell's points: it also averages the views' noise where they overlap);
-3. outlier removal: open3d's statistical filter (or the radius filter) on
-   the voxel means;
 4. closing the held base face: it is behind the tool flange, so the cloud is
-   completed with samples of its cross-section (the convex hull's section
-   by the plane x = base_x), so that the cloud stands for the whole solid.
+   completed with samples of the plane x = base_x inside the outline of the
+   cloud's lowest points, so that the cloud stands for the whole solid.
 
-Downsampling before the outlier filter is a measured choice (docs/vision.md):
-the filter then sees about 10x fewer points for the same result, because an
-isolated outlier stays isolated in its own voxel.
+Filtering before downsampling is a measured choice (docs/vision.md,
+``decompgrind bench vision --compare``): filtering the voxel means instead is
+about 3x faster but lets clustered stray returns through (they average into
+voxels of their own).
 """
 from __future__ import annotations
 
@@ -51,6 +52,7 @@ class FusionConfig:
     outlier_radius_mm: float = 1.5
     close_base: bool = True
     base_x_mm: float = 0.0
+    outliers_first: bool = True
 
     @classmethod
     def from_settings(cls, cfg: dict, bounds: tuple[np.ndarray, np.ndarray] | None) -> "FusionConfig":
@@ -65,7 +67,7 @@ class FusionConfig:
         return cls(crop_lo=lo, crop_hi=hi, voxel_mm=float(cfg["voxel_mm"]), outliers=cfg["outliers"],
                    outlier_neighbors=int(cfg["outlier_neighbors"]), outlier_std=float(cfg["outlier_std"]),
                    outlier_radius_mm=float(cfg["outlier_radius_mm"]), close_base=bool(cfg["close_base"]),
-                   base_x_mm=float(cfg["base_x_mm"]))
+                   base_x_mm=float(cfg["base_x_mm"]), outliers_first=bool(cfg["outliers_first"]))
 
 
 @dataclass
@@ -93,19 +95,28 @@ def fuse(views: list[View], cfg: FusionConfig) -> Fused:
     pts = pts[np.all((pts >= cfg.crop_lo) & (pts <= cfg.crop_hi), axis=1)]
     counts["cropped"] = len(pts)
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
-    if cfg.voxel_mm > 0 and len(pts):
+    if cfg.outliers_first:
+        pcd = _remove_outliers(pcd, cfg)
+        counts["filtered"] = len(pcd.points)
+    if cfg.voxel_mm > 0 and len(pcd.points):
         pcd = pcd.voxel_down_sample(cfg.voxel_mm)
     counts["downsampled"] = len(pcd.points)
-    if cfg.outliers == "statistical" and len(pcd.points) > cfg.outlier_neighbors:
-        pcd, _ = pcd.remove_statistical_outlier(nb_neighbors=cfg.outlier_neighbors, std_ratio=cfg.outlier_std)
-    elif cfg.outliers == "radius" and len(pcd.points):
-        pcd, _ = pcd.remove_radius_outlier(nb_points=cfg.outlier_neighbors, radius=cfg.outlier_radius_mm)
+    if not cfg.outliers_first:
+        pcd = _remove_outliers(pcd, cfg)
+        counts["filtered"] = len(pcd.points)
     out = np.asarray(pcd.points)
-    counts["filtered"] = len(out)
     if cfg.close_base and len(out) >= 4:
         out = np.concatenate([out, base_face(out, cfg.base_x_mm, cfg.voxel_mm or shape.surface_spacing(out))])
     counts["closed"] = len(out)
     return Fused(points=out.astype(np.float32), counts=counts, compute_s=time.perf_counter() - t0)
+
+
+def _remove_outliers(pcd, cfg: FusionConfig):
+    if cfg.outliers == "statistical" and len(pcd.points) > cfg.outlier_neighbors:
+        pcd, _ = pcd.remove_statistical_outlier(nb_neighbors=cfg.outlier_neighbors, std_ratio=cfg.outlier_std)
+    elif cfg.outliers == "radius" and len(pcd.points):
+        pcd, _ = pcd.remove_radius_outlier(nb_points=cfg.outlier_neighbors, radius=cfg.outlier_radius_mm)
+    return pcd
 
 
 def base_face(points: np.ndarray, base_x: float, spacing: float) -> np.ndarray:

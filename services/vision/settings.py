@@ -18,6 +18,7 @@ DEFAULTS = {
     "outlier_neighbors": 16,    # statistical: neighbours; radius: minimum points within outlier_radius_mm
     "outlier_std": 2.5,         # statistical: keep points within mean + this * std of the neighbour distance
     "outlier_radius_mm": 1.5,   # radius filter
+    "outliers_first": True,     # filter the raw points, then downsample (false: the other way round; docs/vision.md)
     # The held base face (x = base_x_mm in P) is behind the tool flange and never
     # seen: close the cloud there with samples of its cross-section, so that the
     # cloud describes the whole solid (the shape error compares whole surfaces).

@@ -1,0 +1,91 @@
+"""`decompgrind bench vision`: one observation's compute (fusion and filtering).
+
+Views are rendered once per workpiece by simhw's simulated sensor (default
+tour, the default noise and dropouts, plus stray returns and a background
+wall as a real structured-light sensor sees them); the timed part is what the
+vision service does with them: frames, crop, voxel downsampling, outlier
+removal, closing the base face. The quality of each cloud is its Chamfer
+discrepancy to the true surface. ``--compare`` also times the other order
+(downsampling first, then the outlier filter on the voxel means).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+
+WORKPIECES = ("WP-E1", "WP-E2", "WP-E3")
+
+
+def views_with_clutter(wp, seed: int):
+    """The default tour of the uncut workpiece, with 1 % stray returns near
+    the part and a background wall behind it in every view."""
+    from decompgrind.services.vision import fusion
+    from decompgrind.services.vision.sources import RenderSource, capture_tour
+    from decompgrind.shared import geometry
+    rng = np.random.default_rng(seed)
+    out = []
+    for v in capture_tour(RenderSource(wp, [], seed=seed)):
+        p = fusion.view_in_workpiece_frame(v)
+        stray = p[rng.choice(len(p), max(1, len(p) // 100))] + rng.normal(0, 2.0, (max(1, len(p) // 100), 3))
+        wall = np.column_stack([np.full(2000, -40.0), rng.uniform(-60, 60, (2000, 2))])
+        world = geometry.transform_points(np.concatenate([stray, wall]), v.follower_pose)
+        extra = geometry.inverse_transform_points(world, v.sensor_pose).astype(np.float32)
+        out.append(v._replace(points=np.concatenate([v.points, extra])))
+    return out
+
+
+def run(repeats: int, compare: bool, log=print) -> dict:
+    from decompgrind.services.vision import fusion, settings
+    from decompgrind.shared import shape, workpiece
+    orders = {"filter_then_downsample": True}
+    if compare:
+        orders["downsample_then_filter"] = False
+    out = {}
+    for label, first in orders.items():
+        times, errors, counts = [], [], []
+        for name in WORKPIECES:
+            wp = workpiece.load(name)
+            views = views_with_clutter(wp, seed=0)
+            cfg = fusion.FusionConfig.from_settings(dict(settings.DEFAULTS, outliers_first=first), wp.bounds())
+            fusion.fuse(views, cfg)   # warm-up
+            for _ in range(repeats):
+                f = fusion.fuse(views, cfg)
+                times.append(f.compute_s)
+            errors.append(shape.chamfer(f.points, wp.initial_surface(0.5)))
+            counts.append(f.counts)
+            log(f"  {label:24s} {name}: {np.median(times[-repeats:]):.3f} s, {f.counts['captured']} -> "
+                f"{f.counts['closed']} points, Chamfer to the true surface {errors[-1]:.4f} mm^2")
+        a = np.asarray(times)
+        out[label] = {"observation_compute_s": {"median": float(np.median(a)), "p90": float(np.percentile(a, 90)),
+                                                "max": float(a.max()), "n": int(a.size)},
+                      "chamfer_to_truth_mm2": {n: e for n, e in zip(WORKPIECES, errors)},
+                      "counts": {n: c for n, c in zip(WORKPIECES, counts)}}
+    result = dict(out["filter_then_downsample"])
+    result["views"] = int(len(views))
+    if compare:
+        result["compare"] = {"downsample_then_filter": out["downsample_then_filter"]}
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="decompgrind bench vision", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument("--repeats", type=int, default=10, help="timed fusions per workpiece")
+    parser.add_argument("--compare", action="store_true", help="also time the other filter order")
+    args = parser.parse_args(argv)
+    log = (lambda *_a, **_k: None) if args.json else print
+    result = run(args.repeats, args.compare, log)
+    if args.json:
+        print(json.dumps(result))
+    else:
+        c = result["observation_compute_s"]
+        print(f"observation_compute_s ({result['views']} views): median {c['median']:.3f} s, p90 {c['p90']:.3f} s, "
+              f"max {c['max']:.3f} s over {c['n']} (goal: median <= 1 s); Chamfer to the true surface "
+              + ", ".join(f"{k} {v:.4f}" for k, v in result["chamfer_to_truth_mm2"].items()))
+        if "compare" in result:
+            o = result["compare"]["downsample_then_filter"]
+            print(f"downsampling before the filter: median {o['observation_compute_s']['median']:.3f} s, Chamfer to the "
+                  f"true surface " + ", ".join(f"{k} {v:.4f}" for k, v in o["chamfer_to_truth_mm2"].items()))
+    return 0
