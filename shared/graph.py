@@ -25,6 +25,7 @@ class KeySpec:
     kind: str
     qos: str = "event"
     reply: str | None = None
+    pool: bool = False          # served by interchangeable replicas (Node.query asks again while none is free)
 
 
 @dataclass(frozen=True)

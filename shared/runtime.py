@@ -46,12 +46,21 @@ QOS = {
 }
 
 
+# How often a query on a pooled key asks again while no replica is free.
+POOL_RETRY_S = 0.1
+
+
 class UndeclaredKey(RuntimeError):
     pass
 
 
 class QueryFailed(RuntimeError):
     """A query got no valid reply: timeout, error reply, or bad payload."""
+
+
+class NoReply(QueryFailed):
+    """No queryable answered at all: none declared (or, in a pool, none
+    free), it went away during the query, or the timeout passed."""
 
 
 class ReplyError(Exception):
@@ -317,10 +326,19 @@ class Node:
     def serve(self, rel: str, handler: Callable[[dict], dict], schema: str | None = None) -> None:
         """Queryable: ``handler(request) -> reply``; a BadMessage or ReplyError
         becomes an error reply ``{"error": text}``; the service keeps serving."""
+        self._declared.append(self.session.declare_queryable(self.key(rel), self.answer(rel, handler, schema)))
+
+    def answer(self, rel: str, handler: Callable[[dict], dict], schema: str | None = None,
+               key: str | None = None) -> Callable[[zenoh.Query], None]:
+        """The query callback ``serve`` declares (validation, counting, error
+        replies), also for a queryable a service declares itself on ``key``
+        (a pool replica on several cells: services/gcsp/pool.py); replies go
+        on that key, or on the query's own where it has wildcards."""
         self._check("serves", rel)
         spec = self.graph.spec_for(rel)
         req_schema = schema or (spec.schema if spec else "Any")
-        full = self.key(rel)
+        full = key or self.key(rel)
+        concrete = "*" not in full
 
         def on_query(query: zenoh.Query) -> None:
             try:
@@ -334,20 +352,33 @@ class Node:
             self.received[rel] += 1
             try:
                 reply = handler(req)
-                query.reply(full, codec.encode(reply))
+                query.reply(full if concrete else query.key_expr, codec.encode(reply))
             except (BadMessage, ReplyError) as exc:
                 self.reject(rel, str(exc))
                 query.reply_err(codec.encode({"error": str(exc)}))
             except Exception as exc:
                 log.exception("query handler for %s failed", rel)
                 query.reply_err(codec.encode({"error": f"internal error: {exc!r}"}))
-        self._declared.append(self.session.declare_queryable(full, on_query))
+        return on_query
 
     def query(self, rel: str, request: dict, timeout: float = 10.0) -> dict:
         """Send one query and return the validated reply, or raise QueryFailed."""
         self._check("queries", rel)
         spec = self.graph.spec_for(rel)
-        return query(self.session, self.key(rel), request, timeout, reply_schema=spec.reply if spec else None)
+        reply_schema = spec.reply if spec else None
+        if spec is None or not spec.pool:
+            return query(self.session, self.key(rel), request, timeout, reply_schema=reply_schema)
+        # A pool (graph: pool = true) declares only its free replicas: a query
+        # none of them took, or whose replica died under it, is asked again.
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                return query(self.session, self.key(rel), request, max(0.1, deadline - time.monotonic()),
+                             reply_schema=reply_schema)
+            except NoReply:
+                if time.monotonic() + POOL_RETRY_S >= deadline or self.stopping.is_set():
+                    raise
+                time.sleep(POOL_RETRY_S)
 
     def watch(self, service: str, on_change: Callable[[bool], None]) -> None:
         """Liveliness of another service: on_change(True/False), with history."""
@@ -379,6 +410,7 @@ class Node:
 def query(session: zenoh.Session, full_key: str, request: dict, timeout: float, reply_schema: str | None = None) -> dict:
     """One query on a full key; returns the first valid reply."""
     errors = []
+    started = time.monotonic()
     replies = session.get(full_key, payload=codec.encode(request), timeout=timeout)
     for reply in replies:
         if reply.ok is not None:
@@ -392,7 +424,11 @@ def query(session: zenoh.Session, full_key: str, request: dict, timeout: float, 
                 errors.append(codec.decode(reply.err.payload.to_bytes()).get("error", "error"))
             except BadMessage:
                 errors.append(reply.err.payload.to_bytes().decode("utf-8", "replace"))
-    raise QueryFailed(f"{full_key}: " + ("; ".join(errors) if errors else f"no reply within {timeout} s"))
+    if errors:
+        raise QueryFailed(f"{full_key}: " + "; ".join(errors))
+    if time.monotonic() - started < 0.9 * timeout:
+        raise NoReply(f"{full_key}: no reply: no queryable answered (none is declared, or it went away during the query)")
+    raise NoReply(f"{full_key}: no reply within {timeout} s")
 
 
 def run_service(service: str, cfg: dict[str, Any]) -> int:
