@@ -104,8 +104,11 @@ class Cell:
         return self.k * DT + self.t_offset
 
     def advance_clock(self, seconds: float) -> None:
-        """Charge cell time without stepping (a lockstep sensor capture)."""
+        """Charge cell time without stepping (a lockstep sensor capture); the
+        waiting tick's states carry the charged time."""
         self.t_offset += seconds
+        for msg in self.states:
+            msg["t"] = self.t
 
     def estop(self) -> None:
         """Brake both arms and keep them braked until the next reset."""

@@ -112,6 +112,9 @@ class SimHW:
             job = self.cell.capture_job(req["view"])
             if self.lockstep:
                 self.cell.advance_clock(job.dwell_s)
+                # the waiting tick again, at the charged time: the controller's next
+                # job must start from it, not from the time before the capture
+                self.publish(self.cell.states)
         reply = job.run()
         if self.lockstep:
             reply["t"] = reply["t"] + job.dwell_s
