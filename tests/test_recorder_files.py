@@ -324,3 +324,13 @@ def test_a_file_cut_anywhere_recovers_to_an_indexed_prefix(tmp_path):
             bad(tmp_path / "junk.mcap")
         with pytest.raises(files.RecordingError, match="cannot open"):
             bad(tmp_path / "missing.mcap")
+
+
+def test_live_view_on_a_taken_port_is_a_settings_error():
+    import socket
+    from decompgrind.services.recorder.live import LiveView
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        with pytest.raises(SettingsError, match="recorder.live_port"):
+            LiveView("127.0.0.1", taken.getsockname()[1], "test")

@@ -15,6 +15,8 @@ import time
 
 import foxglove
 
+from decompgrind.shared.settings import SettingsError
+
 from .transcode import Out
 
 log = logging.getLogger("decompgrind.recorder")
@@ -25,7 +27,10 @@ LATCHED_PREFIXES = ("/scene/", "/gcsp/planned/planes", "/ctl/state/plane")
 class LiveView:
     def __init__(self, host: str, port: int, name: str, relatch_s: float = 1.0):
         self.context = foxglove.Context()
-        self.server = foxglove.start_server(name=name, host=host, port=port, context=self.context)
+        try:
+            self.server = foxglove.start_server(name=name, host=host, port=port, context=self.context)
+        except RuntimeError as exc:   # the port is taken, the host is not ours
+            raise SettingsError(f"recorder.live_port: cannot serve on {host}:{port}: {exc}") from None
         self.port = self.server.port
         self.relatch_s = relatch_s
         self._channels: dict[str, foxglove.Channel] = {}
