@@ -151,6 +151,7 @@ class Supervisor:
         kind, segment = self.job_kind, getattr(job, "id", None)
         reply = result.reply
         if reply is not None:
+            reply.setdefault("t", t)        # when the job ended (a segment: after its retract)
             self.last_reason = reply["reason"]
             if kind == "segment":
                 self.segments_done += 1
@@ -179,7 +180,7 @@ class Supervisor:
             if job.reason is None:
                 job.reason = reason
             reply = job.make_reply()
-            reply["reason"], reply["ok"] = reason, False
+            reply["reason"], reply["ok"], reply["t"] = reason, False, t
             return kind, reply
         return kind, {"ok": False, "reason": reason, "t": t}
 

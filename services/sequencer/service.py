@@ -192,6 +192,9 @@ class BusPorts:
         figures = dict(reply["figures"])
         if isinstance(figures.get("t_end"), (int, float)):
             self._advance(figures["t_end"])
+        if isinstance(reply.get("t"), (int, float)):
+            # the end of the retract: the segment's own time, whenever its ctl/event arrives
+            self._advance(reply["t"])
         return SegmentOutcome(id=reply["id"], reason=reply["reason"], ok=reply["ok"], figures=figures)
 
     def clock(self) -> float:
