@@ -98,13 +98,13 @@ def test_checkpoint_for_another_architecture_fails_clearly(tmp_path):
     claimed = _rewrite(small, tmp_path / "claimed.pt", architecture={**model.asdict(Architecture()), "hidden": 512,
                                                                       "layers": 4})
     with pytest.raises(CheckpointError, match=r"claimed\.pt: weights do not match the declared architecture "
-                                              r"\(lstm 4x512 residual\)"):
+                                              r"\(lstm 4x512\)"):
         model.load_checkpoint(claimed)
     gru = _rewrite(small, tmp_path / "gru.pt", architecture={**model.asdict(Architecture()), "kind": "gru"})
     with pytest.raises(CheckpointError, match=r"gru\.pt: bad metadata: architecture kind 'gru' is not supported"):
         model.load_checkpoint(gru)
-    with pytest.raises(CheckpointError, match=r"small\.pt: checkpoint is for lstm 2x16 residual, "
-                                              r"expected lstm 4x512 residual"):
+    with pytest.raises(CheckpointError, match=r"small\.pt: checkpoint is for lstm 2x16, "
+                                              r"expected lstm 4x512"):
         model.load_checkpoint(small, expect=Architecture())
 
 

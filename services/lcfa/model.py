@@ -2,17 +2,19 @@
 
 Network (paper, "Training of Local Contact-Force Adaptation"): a stacked LSTM
 (4 layers of 512 units) and one linear layer, from the follower state z_f to
-the next leader state z_l_hat (6 numbers each). Two choices go beyond the
-paper, both documented in docs/lcfa.md:
+the next leader state z_l_hat (6 numbers each). The policy is stateful
+(beyond the paper, see docs/lcfa.md): one 20 Hz tick is one LSTM time step
+with (h, c) carried across ticks, so the n-step window of
+(window_imitation) is the recurrent state, trained with truncated
+back-propagation over n steps.
 
-- the policy is stateful: one 20 Hz tick is one LSTM time step with (h, c)
-  carried across ticks, so the n-step window of (window_imitation) is the
-  recurrent state (trained with truncated back-propagation over n steps);
-- for the numbers of z_l that the bilateral mirror of the follower explains
-  (x_l = x_f, F_l = -F_f; chosen from the training data: where the residual
-  varies less than the state itself), the linear layer predicts the
-  leader's deviation from the mirror: a fixed skip connection, no extra
-  parameters, the same least-squares objective on z_l.
+An option (``residual``, off by default): for the numbers of z_l that the
+bilateral mirror of the follower explains (x_l = x_f, F_l = -F_f; chosen
+from the training data: where the residual varies less than the state
+itself), the linear layer predicts the leader's deviation from the mirror,
+a fixed skip connection. It lowers the open-loop loss but in closed loop
+the policy then copies the follower's force back (a low-force fixed
+point), so the paper's direct prediction is the default.
 
 Checkpoint: ``torch.save`` of a plain dict (tensors and plain values only, so
 it loads with ``weights_only=True``) holding the architecture, weights,
@@ -65,7 +67,7 @@ class Architecture:
     input_size: int = STATE_SIZE
     output_size: int = STATE_SIZE
     kind: str = KIND
-    residual: bool = True        # skip the bilateral mirror where it explains z_l (see the module doc)
+    residual: bool = False       # skip the bilateral mirror where it explains z_l (see the module doc)
 
     def check(self) -> "Architecture":
         if self.kind != KIND:
