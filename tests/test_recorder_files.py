@@ -69,6 +69,33 @@ class ProtobufDecoder:
         return cls.FromString(data)
 
 
+FOXGLOVE_TYPES = {"boolean", "string", "number", "integer", "object", "array"}
+
+
+def assert_foxglove_json_schema(schema: dict, path: str = "") -> None:
+    """What Foxglove's (and Lichtblick's) JSON schema parser accepts: a root
+    object; every property one type of FOXGLOVE_TYPES; objects with
+    properties; array items of one type that is not an array."""
+    assert schema.get("type") == "object" and isinstance(schema.get("properties"), dict), path or "root"
+    for name, prop in schema["properties"].items():
+        where = f"{path}.{name}"
+        assert isinstance(prop.get("type"), str) and prop["type"] in FOXGLOVE_TYPES, (where, prop)
+        if prop["type"] == "object":
+            assert_foxglove_json_schema(prop, where)
+        elif prop["type"] == "array":
+            items = prop.get("items", {})
+            assert items.get("type") in FOXGLOVE_TYPES - {"array"}, (where, items)
+            if items["type"] == "object":
+                assert_foxglove_json_schema(items, where + "[]")
+
+
+# null stands for "no value" (a non-finite number, an optional field sent empty)
+# in any field, on top of the schema's one type per field
+_TYPES = jsonschema.Draft202012Validator.TYPE_CHECKER
+NullableValidator = jsonschema.validators.extend(jsonschema.Draft202012Validator, type_checker=_TYPES.redefine_many({
+    t: (lambda t: lambda checker, value: value is None or _TYPES.is_type(value, t))(t) for t in FOXGLOVE_TYPES}))
+
+
 def decode_all(path: Path) -> dict[str, list]:
     """Every message of every channel, decoded with the file's own schemas."""
     proto = ProtobufDecoder()
@@ -88,7 +115,8 @@ def decode_all(path: Path) -> dict[str, list]:
             elif channel.message_encoding == "json":
                 assert schema.encoding == "jsonschema"
                 if channel.id not in validators:
-                    validators[channel.id] = jsonschema.Draft202012Validator(json.loads(schema.data))
+                    assert_foxglove_json_schema(json.loads(schema.data))
+                    validators[channel.id] = NullableValidator(json.loads(schema.data))
                 decoded = json.loads(message.data)   # strict: NaN or Infinity would not parse below
                 json.loads(message.data, parse_constant=lambda c: pytest.fail(f"{channel.topic}: {c} in JSON"))
                 validators[channel.id].validate(decoded)
@@ -107,7 +135,7 @@ def test_json_view_names_vectors_and_nulls_non_finite():
     msg = {"v": 1, "t": 1.5, "seq": 3, "x": [0.1, 0.2], "f": [float("nan"), -2.0],
            "pose": [0.1, 0.0, 0.2, 0.0, 0.1, float("inf")], "z_f": [1, 2, 3, 4, 5, 6.5],
            "figures": {"ft_mean": float("nan"), "n": 3}, "mode": "policy", "stopped": False}
-    view = transcode.jsonable(msg)
+    view = transcode.jsonable(msg, transcode.flat_fields("ArmState"))
     assert view == {"t": 1.5, "seq": 3, "x0": 0.1, "x1": 0.2, "f0": None, "f1": -2.0,
                     "pose": {"x": 0.1, "y": 0.0, "z": 0.2, "rx": 0.0, "ry": 0.1, "rz": None},
                     "z_f": {"x0": 1, "x1": 2, "dx0": 3, "dx1": 4, "f0": 5, "f1": 6.5},
@@ -140,6 +168,7 @@ def same_document(a, b) -> bool:
     return a == b and type(a) is type(b)
 
 
+FLAT = {"x": 2, "f": 2, "u": 3}
 finite = st.floats(allow_nan=True, allow_infinity=True, width=64)
 value = st.one_of(finite, st.integers(-2**40, 2**40), st.booleans(), st.text(max_size=8),
                   st.lists(st.floats(allow_nan=True, allow_infinity=True), min_size=1, max_size=10))
@@ -152,7 +181,7 @@ value = st.one_of(finite, st.integers(-2**40, 2**40), st.booleans(), st.text(max
 def test_compiled_encoder_matches_the_generic_path_or_refuses(first, second):
     """The 1 kHz fast path gives the generic path's document, and refuses
     (ShapeMismatch) whatever it was not built for, NaN included."""
-    enc = transcode.compile_encoder(first)
+    enc = transcode.compile_encoder(first, FLAT)
     if enc is None:
         return
     for msg in (first, second, {**first}):
@@ -160,7 +189,7 @@ def test_compiled_encoder_matches_the_generic_path_or_refuses(first, second):
             fast = enc(msg)
         except transcode.ShapeMismatch:
             continue
-        generic = json.loads(transcode.encode_json(transcode.jsonable(msg)))
+        generic = json.loads(transcode.encode_json(transcode.jsonable(msg, FLAT)))
         assert same_document(json.loads(fast, parse_constant=lambda c: pytest.fail(f"{c} passed the fast path")),
                              generic)
         assert list(json.loads(fast)) == list(generic)        # same fields in the same order
@@ -172,9 +201,12 @@ def test_json_schema_names_optional_fields_the_first_message_lacks():
     props = schema["properties"]
     assert {"plane", "c_con", "err", "segment", "z_f"} <= set(props)
     assert set(props["plane"]["properties"]) == {"theta", "psi", "x"}
+    assert_foxglove_json_schema(schema)
     later = transcode.jsonable({"t": 1.0, "seq": 1, "mode": "policy", "z_f": [0.0] * 6, "z_l": [0.0] * 6,
                                 "plane": [0.0, 0.1, 17.5], "c_con": float("nan"), "err": 0.1, "segment": "e/0"})
-    jsonschema.validate(later, schema)
+    NullableValidator(schema).validate(later)
+    with pytest.raises(jsonschema.ValidationError):
+        NullableValidator(schema).validate({**later, "mode": 3})      # the types are still checked
 
 
 # --- files -----------------------------------------------------------------------

@@ -498,10 +498,8 @@ class Recorder:
                 "per_key": {r.rel: r.received for r in list(self._routes.values()) if r is not None}}
 
 
-STATS_SCHEMA = SchemaDef("decompgrind.RecorderStats", "jsonschema", json.dumps({
-    "type": "object", "title": "RecorderStats",
-    "properties": {k: {"type": ["number", "null"]} for k in (
+STATS_SCHEMA = SchemaDef("decompgrind.RecorderStats", "jsonschema", json.dumps(
+    transcode.json_schema(None, {k: 0 for k in (
         "received", "written", "raw_written", "excluded", "undecodable", "transcode_errors", "dropped", "files",
-        "flushes", "durable_received", "bytes_in")} | {"file": {"type": ["string", "null"]},
-                                                        "episode": {"type": ["string", "null"]}},
-}, separators=(",", ":")).encode())
+        "flushes", "durable_received", "bytes_in")} | {"file": "", "episode": ""}) | {"title": "RecorderStats"},
+    separators=(",", ":")).encode())

@@ -5,12 +5,13 @@ every decoded message gets a JSON twin whose numbers the Plot panel can
 plot, and geometry gets Foxglove's own schemas (protobuf, encoded by
 foxglove-sdk):
 
-- JSON: topic ``/`` + relative key. Short vectors become named fields
-  (``x`` [2] -> ``x0, x1``; ``z_f`` -> ``{x0, x1, dx0, dx1, f0, f1}``;
+- JSON: topic ``/`` + relative key. The graph's short vectors become named
+  fields (``x`` [2] -> ``x0, x1``; ``z_f`` -> ``{x0, x1, dx0, dx1, f0, f1}``;
   poses -> ``{x, y, z, rx, ry, rz}``; planes -> ``{theta, psi, x}``), so a
   plot path reads ``/hw/follower/state.f0``. Non-finite numbers become null
   (Foxglove's JSON parser rejects NaN). Big arrays are summarised; their
-  points go to a PointCloud channel.
+  points go to a PointCloud channel. The JSON schemas stay in the subset
+  Foxglove's schema parser accepts (``infer_schema``).
 - ``foxglove.PointCloud``: every (N, 3) float array field, topic
   ``/<key>/<field>`` (``/vision/cloud/points``), in metres.
 - ``foxglove.FrameTransform``: arm poses (``/hw/<arm>/state/tf``), at most
@@ -48,7 +49,7 @@ LAYOUTS: dict[str, tuple[str, ...]] = {
     "pose": POSE_NAMES, "pose_target": POSE_NAMES, "sensor_pose": POSE_NAMES, "follower_pose": POSE_NAMES,
     "plane": PLANE_NAMES,
 }
-FLATTEN_MAX = 8          # numeric lists up to this length become name0, name1, ...
+FLATTEN_MAX = 8          # declared vectors up to this length become name0, name1, ...
 SMALL_ARRAY = 64         # ndarrays up to this many elements go into the JSON whole
 
 
@@ -84,31 +85,50 @@ def _finite(v: float) -> float | None:
     return v if math.isfinite(v) else None
 
 
-def _number_list(values: Iterable) -> list:
+def _scalar(v: Any) -> Any:
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    if isinstance(v, (int, str, bool)) or v is None:
+        return v
+    if isinstance(v, dict):
+        return jsonable(v)
+    if isinstance(v, np.generic):
+        return _scalar(v.item())
+    return str(v)
+
+
+def _rows(rows: list, names: tuple[str, ...] | None = None) -> list:
+    """A list of numeric rows -> a list of objects {c0, c1, ...} (or named
+    columns): Foxglove's JSON schemas have no arrays of arrays."""
     out = []
-    for v in values:
-        if isinstance(v, float):
-            out.append(v if math.isfinite(v) else None)
-        elif isinstance(v, (list, tuple)):
-            out.append(_number_list(v))
-        else:
-            out.append(v if isinstance(v, (int, str, bool)) or v is None else jsonable(v))
+    for row in rows:
+        row = row if isinstance(row, (list, tuple)) else [row]
+        cols = names if names is not None and len(names) == len(row) else [f"c{j}" for j in range(len(row))]
+        out.append({k: _scalar(v) for k, v in zip(cols, row)})
     return out
 
 
-def _put(out: dict, name: str, value: Any) -> None:
-    """Write one field of a message into the flat JSON view."""
+def _list(values: list | tuple) -> list:
+    if values and isinstance(values[0], (list, tuple)):
+        return _rows(list(values))
+    return [_scalar(v) for v in values]
+
+
+def _put(out: dict, name: str, value: Any, flat: dict[str, int] = {}) -> None:  # noqa: B006 - read only
+    """Write one field of a message into the flat JSON view. ``flat``: the
+    fixed-length vector fields (name -> length) that become name0, name1..."""
     if isinstance(value, float):
         out[name] = value if math.isfinite(value) else None
     elif isinstance(value, (list, tuple)):
         layout = LAYOUTS.get(name)
-        if layout is not None and len(value) == len(layout) and all(isinstance(v, (int, float)) for v in value):
+        numeric = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)
+        if layout is not None and len(value) == len(layout) and numeric:
             out[name] = {k: (v if math.isfinite(v) else None) for k, v in zip(layout, value)}
-        elif 0 < len(value) <= FLATTEN_MAX and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
+        elif flat.get(name) == len(value) and numeric:
             for i, v in enumerate(value):
                 out[f"{name}{i}"] = v if math.isfinite(v) else None
         else:
-            out[name] = _number_list(value)
+            out[name] = _list(value)
     elif isinstance(value, dict):
         out[name] = jsonable(value)
     elif isinstance(value, np.ndarray):
@@ -116,25 +136,48 @@ def _put(out: dict, name: str, value: Any) -> None:
     elif isinstance(value, (bytes, bytearray, memoryview)):
         out[name] = {"bytes": len(value)}
     elif isinstance(value, np.generic):
-        _put(out, name, value.item())
+        _put(out, name, value.item(), flat)
     else:  # int, str, bool, None
         out[name] = value
 
 
 def _array_view(name: str, arr: np.ndarray) -> Any:
-    if arr.size <= SMALL_ARRAY and arr.dtype.kind in "fiub":
-        if arr.ndim == 2 and arr.shape[1] == 3 and name == "planes":
-            return [{k: _finite(float(v)) for k, v in zip(PLANE_NAMES, row)} for row in arr.tolist()]
-        return _number_list(arr.tolist())
+    """Small arrays in full (rows as objects), big ones summarised (their
+    points go to a PointCloud channel)."""
+    if arr.size <= SMALL_ARRAY and arr.dtype.kind in "fiub" and arr.ndim <= 2 \
+            and (arr.ndim < 2 or arr.shape[1] <= FLATTEN_MAX):
+        if arr.ndim == 1:
+            return [_scalar(v) for v in arr.tolist()]
+        return _rows(arr.tolist(), PLANE_NAMES if name == "planes" else None)
+    return array_summary(arr)
+
+
+def array_summary(arr: np.ndarray) -> dict:
     return {"rows": int(arr.shape[0]) if arr.ndim else 1, "shape": list(arr.shape), "dtype": arr.dtype.str}
 
 
-def jsonable(msg: dict) -> dict:
-    """The flat JSON view of a decoded message (the schema version ``v`` is dropped)."""
+def jsonable(msg: dict, flat: dict[str, int] = {}) -> dict:  # noqa: B006 - read only
+    """The flat JSON view of a decoded message (the schema version ``v`` is
+    dropped); ``flat`` as for ``_put`` (see ``flat_fields``)."""
     out: dict = {}
     for name, value in msg.items():
         if name != "v":
-            _put(out, str(name), value)
+            _put(out, str(name), value, flat)
+    return out
+
+
+def flat_fields(schema_name: str | None) -> dict[str, int]:
+    """The graph schema's fixed-length vectors (vec(n), n <= 8) without a
+    named layout: ArmState x -> x0, x1. Variable-length lists stay arrays,
+    so that a field has one shape in every message."""
+    out = {}
+    for field, checker in messages.SCHEMAS.get(schema_name or "", {}).items():
+        if isinstance(checker, messages.Optional):
+            checker = checker.checker
+        if getattr(checker, "__qualname__", "").startswith("vec.") and field not in LAYOUTS:
+            n = int(inspect.getclosurevars(checker).nonlocals.get("n", 0))
+            if 0 < n <= FLATTEN_MAX:
+                out[field] = n
     return out
 
 
@@ -152,8 +195,8 @@ class ShapeMismatch(Exception):
 _ESCAPE = json.encoder.encode_basestring
 
 
-def compile_encoder(first: dict) -> Callable[[dict], bytes] | None:
-    """A fast path for ``encode_json(jsonable(m))`` on the 1 kHz keys.
+def compile_encoder(first: dict, flat: dict[str, int] = {}) -> Callable[[dict], bytes] | None:  # noqa: B006
+    """A fast path for ``encode_json(jsonable(m, flat))`` on the 1 kHz keys.
 
     Built from one message's field names and value types (numbers, strings,
     flags, short numeric lists), it formats the JSON with one %-template: the
@@ -197,8 +240,8 @@ def compile_encoder(first: dict) -> Callable[[dict], bytes] | None:
             layout = LAYOUTS.get(name)
             if layout is not None and len(value) != len(layout):
                 layout = None
-            if layout is None and len(value) > FLATTEN_MAX:
-                return None
+            if layout is None and flat.get(name) != len(value):
+                return None   # a list that stays an array: the generic path
             elems = [f"{var}_{j}" for j in range(len(value))]
             unpack.append(f"({', '.join(elems)},) = {var} if type({var}) is list and len({var}) == {len(value)} "
                           f"else _mismatch()")
@@ -231,25 +274,24 @@ def compile_encoder(first: dict) -> Callable[[dict], bytes] | None:
 
 
 def infer_schema(value: Any) -> dict:
-    """A permissive JSON schema for values shaped like ``value``: every field
-    may also be null (non-finite numbers, optional fields)."""
+    """The JSON schema of values shaped like ``value``, in the subset
+    Foxglove's (and Lichtblick's) schema parser accepts: one ``type`` per
+    field (no type lists, no null type), objects with ``properties``, arrays
+    of one item type and never of arrays. A null in the data stands for a
+    non-finite number or an absent value; a field first seen as null is
+    taken for a number."""
     if isinstance(value, bool):
-        return {"type": ["boolean", "null"]}
-    if isinstance(value, (int, float)):
-        return {"type": ["number", "null"]}
+        return {"type": "boolean"}
+    if isinstance(value, (int, float)) or value is None:
+        return {"type": "number"}
     if isinstance(value, str):
-        return {"type": ["string", "null"]}
+        return {"type": "string"}
     if isinstance(value, dict):
-        return {"type": ["object", "null"], "properties": {k: infer_schema(v) for k, v in value.items()}}
+        return {"type": "object", "properties": {k: infer_schema(v) for k, v in value.items()}}
     if isinstance(value, list):
-        items = infer_schema(value[0]) if value else {}
-        if value and isinstance(value[0], (list, dict)):
-            items = {}   # ragged or mixed nested rows: any
-        return {"type": ["array", "null"], "items": items}
-    return {}
-
-
-_ANY_ARRAY = object()
+        first = next((v for v in value if v is not None), None)
+        return {"type": "array", "items": infer_schema(first)}
+    return {"type": "string"}
 
 
 def _prototype(checker: Any) -> Any:
@@ -274,27 +316,24 @@ def _prototype(checker: Any) -> Any:
     if kind == "mapping":
         return {}
     if kind == "array":
-        return _ANY_ARRAY
+        return np.zeros((SMALL_ARRAY + 1, 3))   # the summarised form
     return None
 
 
 def json_schema(schema_name: str | None, first: dict) -> dict:
     """JSON schema of a channel: the graph schema's declared fields (so that
     optional fields absent from the first message are still named) plus
-    whatever else the first message carries."""
+    what the first message carries (its shapes win)."""
     props: dict = {}
-    declared = messages.SCHEMAS.get(schema_name or "", {})
-    for field, checker in declared.items():
+    flat = flat_fields(schema_name)
+    for field, checker in messages.SCHEMAS.get(schema_name or "", {}).items():
         proto = _prototype(checker)
-        if proto is _ANY_ARRAY:
-            props[field] = {"type": ["array", "object", "null"]}
-        elif proto is not None:
+        if proto is not None:
             view: dict = {}
-            _put(view, field, proto)
-            for k, v in view.items():
-                props[k] = infer_schema(v)
-    for k, v in jsonable(first).items():
-        if k not in props or (isinstance(v, (dict, list)) and v):
+            _put(view, field, proto, flat)
+            props.update((k, infer_schema(v)) for k, v in view.items())
+    for k, v in jsonable(first, flat).items():
+        if v is not None or k not in props:
             props[k] = infer_schema(v)
     return {"type": "object", "title": schema_name or "message", "properties": props}
 
@@ -453,6 +492,7 @@ class KeyTranscoder:
         self._last_plane: tuple | None = None
         parts = rel.split("/")
         self.arm_frame = ARM_FRAMES.get(parts[1]) if len(parts) == 3 and parts[0] == "hw" and parts[2] == "state" else None
+        self.flat = flat_fields(schema_name)
         self._encoders: dict[tuple, Callable[[dict], bytes] | None] = {}   # by field names
         self._encoder: Callable[[dict], bytes] | None = None
         self.extra: list[Callable[[dict, int], Iterable[Out]]] = []
@@ -478,7 +518,7 @@ class KeyTranscoder:
         if data is None:
             names = tuple(msg)
             if names not in self._encoders:
-                self._encoders[names] = compile_encoder(msg) if len(self._encoders) < 16 else None
+                self._encoders[names] = compile_encoder(msg, self.flat) if len(self._encoders) < 16 else None
             encoder = self._encoders[names]
             if encoder is not None:
                 try:
@@ -488,7 +528,7 @@ class KeyTranscoder:
                     pass
         out = []
         if data is None:   # the generic path: anything, including arrays and non-finite numbers
-            data = encode_json(jsonable(msg))
+            data = encode_json(jsonable(msg, self.flat))
             for field, value in msg.items():
                 if isinstance(value, np.ndarray) and value.ndim == 2 and value.shape[1] == 3 \
                         and value.dtype.kind == "f" and field != "planes":
