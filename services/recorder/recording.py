@@ -227,7 +227,6 @@ class Recorder:
         self.closed_files: list[Path] = []
         self.episode: Episode | None = None
         self.model_id = ""
-        self.cell_ns = 0
         self._routes: dict[str, Route | None] = {}
         self._fox_channels: dict[str, Any] = {}      # topic -> channel (one schema per topic)
         self._file_index = 0
@@ -285,12 +284,8 @@ class Recorder:
             except BadMessage:
                 c.undecodable += 1
         episode_end = False
-        if msg is not None:
-            t = msg.get("t")
-            if type(t) is float and 0.0 <= t < 1e10:       # NaN fails the comparison
-                self.cell_ns = int(t * 1e9)
-            if route.is_episode:
-                episode_end = self._episode_event(msg, recv_ns)
+        if msg is not None and route.is_episode:
+            episode_end = self._episode_event(msg, recv_ns)
         f = self.file if self.file is not None else self._open(recv_ns)
         written = 0
         if route.raw is not None:
@@ -299,7 +294,7 @@ class Recorder:
             written = 1
         if msg is not None and route.transcoder is not None:
             try:
-                outs = route.transcoder(msg, self.cell_ns)
+                outs = route.transcoder(msg, recv_ns)
                 if route.is_setpoint and isinstance(msg.get("model_id"), str):
                     self.model_id = msg["model_id"]
             except Exception as exc:  # a strange message must not stop the recording
@@ -382,7 +377,7 @@ class Recorder:
 
     def _emit_workpiece(self, f: McapFile, log_ns: int) -> None:
         if self.opts["foxglove"] and self.episode is not None and self.episode.workpiece_geometry is not None:
-            self._emit(f, transcode.workpiece_scene(self.episode.workpiece_geometry, self.opts, self.cell_ns), log_ns)
+            self._emit(f, transcode.workpiece_scene(self.episode.workpiece_geometry, self.opts, log_ns), log_ns)
 
     # -- files
     def _split_reason(self, now_ns: int) -> str:
@@ -419,7 +414,7 @@ class Recorder:
         if self.episode is not None:
             self._write_episode_records(f, recv_ns)
         if self.opts["foxglove"]:
-            for out in transcode.static_scene(self.opts, self.cell_ns):
+            for out in transcode.static_scene(self.opts, recv_ns):
                 self._emit(f, out, recv_ns)
             self._emit_workpiece(f, recv_ns)
         log.info("recording to %s", path)

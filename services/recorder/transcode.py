@@ -23,7 +23,10 @@ foxglove-sdk):
 Frames: ``world`` (belt surface X = 0, belt along +Z), ``follower`` (the
 follower's pose: the workpiece frame P), ``workpiece`` (P itself, a fixed
 identity child of ``follower``), ``leader``. Foxglove works in metres; bus
-geometry is in millimetres, so it is scaled here.
+geometry is in millimetres, so it is scaled here. Every Foxglove message is
+stamped with the receive time (``stamp_ns``), the clock of the file's
+log_time and of playback, so transforms, clouds and scenes line up; the
+cell time stays in the JSON twins' ``t``.
 """
 from __future__ import annotations
 
@@ -394,7 +397,9 @@ def _color(r: float, g: float, b: float, a: float) -> fm.Color:
 
 
 def _entity(entity_id: str, frame: str, stamp_ns: int, **primitives) -> fm.SceneEntity:
-    return fm.SceneEntity(timestamp=timestamp(stamp_ns), frame_id=frame, id=entity_id, **primitives)
+    # frame-locked: drawn where its frame is now, so the workpiece moves with the follower
+    return fm.SceneEntity(timestamp=timestamp(stamp_ns), frame_id=frame, id=entity_id, frame_locked=True,
+                          **primitives)
 
 
 def scene(entities: list[fm.SceneEntity]) -> bytes:
