@@ -158,13 +158,14 @@ def test_big_arrays_are_summarised_in_json_and_become_point_clouds():
 
 
 def same_document(a, b) -> bool:
-    """Equal JSON documents, numbers to 15 significant digits."""
+    """Equal JSON documents: the same fields, types and values (an integral
+    float may come back as an int)."""
     if isinstance(a, dict):
         return isinstance(b, dict) and a.keys() == b.keys() and all(same_document(a[k], b[k]) for k in a)
     if isinstance(a, list):
         return isinstance(b, list) and len(a) == len(b) and all(same_document(x, y) for x, y in zip(a, b))
     if isinstance(a, float) or isinstance(b, float):
-        return type(a) in (int, float) and type(b) in (int, float) and math.isclose(a, b, rel_tol=1e-14, abs_tol=0)
+        return type(a) in (int, float) and type(b) in (int, float) and a == b
     return a == b and type(a) is type(b)
 
 

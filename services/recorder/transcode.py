@@ -203,7 +203,8 @@ def compile_encoder(first: dict, flat: dict[str, int] = {}) -> Callable[[dict], 
 
     Built from one message's field names and value types (numbers, strings,
     flags, short numeric lists), it formats the JSON with one %-template: the
-    same document as the generic path, numbers to 15 significant digits.
+    same document as the generic path (numbers to 17 significant digits:
+    the same values).
     For a message with other fields or types, or with a non-finite number,
     it raises ShapeMismatch and the caller takes the generic path. Returns
     None when the message holds anything else (arrays, maps, long lists):
@@ -217,9 +218,9 @@ def compile_encoder(first: dict, flat: dict[str, int] = {}) -> Callable[[dict], 
         checks.append(f"type({var}) is {type(value).__name__}")
         numbers.append(var)
         args.append(var)
-        # 15 significant digits: a fixed-width format is three times cheaper
-        # than repr's shortest round trip, and float64 holds 15.9
-        return "%.15g" if type(value) is float else "%d"
+        # 17 significant digits round-trip every float64 exactly, and the
+        # fixed-width format is about three times cheaper than repr's shortest one
+        return "%.17g" if type(value) is float else "%d"
 
     for i, (name, value) in enumerate(first.items()):
         if not isinstance(name, str):
