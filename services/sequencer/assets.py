@@ -16,10 +16,10 @@ demonstrator on the leader, recorded by the recorder, one file per episode:
 
 - WP-T (the paper's LCFA data): the single protocol with the
   ``demonstrate`` method: the target plane once, 5 times on each of WP-T1
-  and WP-T2 (about 5-6 s each);
+  and WP-T2 (about 5-6 s each), the requests of ``decompgrind collect``;
 - continuous whole-workpiece demonstrations (BCIL): ``demonstrate-faces``
-  with the faces in the order a person grinds them
-  (simhw.demonstrator.person_plan: most material first);
+  with the faces in the order a person grinds them, the requests of
+  ``decompgrind collect --continuous``;
 - GCSP-segmented WP-E1 demonstrations (RQ4): ``demonstrate`` in the loop,
   two planes per episode, until the demonstrated grinding time matches the
   WP-T set's ("total number of training steps comparable").
@@ -93,13 +93,13 @@ class Assets:
         return self.root / "demos" / name
 
     # -- collection
-    def _cell(self, out_dir: Path) -> Cell:
+    def _cell(self, out_dir: Path, services: list[str] | None = None) -> Cell:
         out_dir.mkdir(parents=True, exist_ok=True)
-        return Cell(clock=self.clock, record=True, log_dir=self.log_dir,
+        return Cell(clock=self.clock, record=True, log_dir=self.log_dir, services=services,
                     overrides=self.overrides + [f'recorder.dir="{out_dir.resolve()}"',
                                                 f'recorder.prefix="{out_dir.name}"'])
 
-    def _collect(self, name: str, runs: list[tuple[str, str, int, str, dict]]) -> list[dict]:
+    def _collect(self, name: str, runs: list[tuple[str, str, int, str, dict]], services: list[str] | None = None) -> list[dict]:
         """Run demonstration episodes (workpiece, method, seed, protocol, options)
         with the recorder writing into demos/<name>/; returns their results."""
         out_dir = self.demo_dir(name)
@@ -110,7 +110,7 @@ class Assets:
             stale.unlink()
         results = []
         started = time.monotonic()
-        with self._cell(out_dir) as cell:
+        with self._cell(out_dir, services) as cell:
             for i, (wp, method, seed, protocol, options) in enumerate(runs):
                 self.log(f"[collect {name} {i + 1}/{len(runs)}] {method} on {wp}, seed {seed} ...")
                 try:
@@ -127,14 +127,14 @@ class Assets:
         return results
 
     def demonstrations(self, workpiece: str, kind: str) -> list[dict]:
-        if kind == "single":
-            runs = [(workpiece, "demonstrate", seed, "single", {}) for seed in range(self.demos_per_workpiece)]
-            return self._collect(f"{workpiece}-single", runs)
-        if kind == "continuous":
-            faces = self.person_faces(workpiece)
-            runs = [(workpiece, "demonstrate-faces", seed, "loop", {"faces": faces})
-                    for seed in range(self.continuous_demos)]
-            return self._collect(f"{workpiece}-continuous", runs)
+        if kind in ("single", "continuous"):
+            # the same requests `decompgrind collect` makes (lcfa/collect.py)
+            from decompgrind.services.lcfa import collect
+            continuous = kind == "continuous"
+            reqs = collect.plan([workpiece], self.continuous_demos if continuous else self.demos_per_workpiece,
+                                continuous, 0)
+            runs = [(r["workpiece"], r["method"], r["seed"], r["protocol"], r.get("options") or {}) for r in reqs]
+            return self._collect(f"{workpiece}-{kind}", runs, collect.services_for(continuous))
         if kind == "gcsp":
             return self._collect_gcsp(workpiece)
         raise AssetError(f"unknown demonstration kind {kind!r}")
@@ -181,14 +181,6 @@ class Assets:
                 raise AssetError(f"{d}: no recording of episode {res['id']}")
             files += found
         return files
-
-    @staticmethod
-    def person_faces(workpiece: str) -> list[list[float]]:
-        """The faces in the order a person grinds them (the simulated
-        demonstrator's choice: most material beyond a face first)."""
-        from decompgrind.services.simhw.demonstrator import person_plan
-        from decompgrind.shared import workpiece as workpiece_mod
-        return person_plan(workpiece_mod.load(workpiece))
 
     # -- training
     def model(self, training_set: str, retrain: bool = False) -> Path:

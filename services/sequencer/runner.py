@@ -94,10 +94,23 @@ class Cell:
     def query(self, rel: str, request: dict, timeout: float = 10.0) -> dict:
         return runtime.query(self.session, keys.key(self.cell, rel), request, timeout)
 
+    def check_policy(self) -> dict:
+        """lcfa's status, or RunFailed saying why it serves no policy."""
+        try:
+            status = self.query("lcfa/status", {}, timeout=10.0)
+        except runtime.QueryFailed as exc:
+            raise RunFailed(f"lcfa does not answer: {exc}") from None
+        if not status.get("model"):
+            raise RunFailed(f"lcfa serves no policy: {status.get('reason', 'unknown reason')}")
+        return status
+
     def run(self, workpiece: str, method: str, seed: int = 0, protocol: str = "loop",
             options: dict | None = None, model: str | None = None, forces: bool = False,
             timeout_s: float = 7200.0) -> dict:
         """One episode; the sequencer's result map (plus ``forces`` when asked)."""
+        from . import methods
+        if methods.get(method).needs_policy:
+            self.check_policy()
         req: dict[str, Any] = {"workpiece": workpiece, "method": method, "seed": int(seed), "protocol": protocol}
         if options:
             req["options"] = options
