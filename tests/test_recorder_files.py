@@ -4,7 +4,6 @@ episodes, metadata, attachments, crash recovery of a file cut mid-write."""
 from __future__ import annotations
 
 import json
-import math
 import shutil
 from pathlib import Path
 
@@ -157,18 +156,6 @@ def test_big_arrays_are_summarised_in_json_and_become_point_clouds():
     assert (cloud.timestamp.seconds, cloud.timestamp.nanos) == (2, 0)
 
 
-def same_document(a, b) -> bool:
-    """Equal JSON documents: the same fields, types and values (an integral
-    float may come back as an int)."""
-    if isinstance(a, dict):
-        return isinstance(b, dict) and a.keys() == b.keys() and all(same_document(a[k], b[k]) for k in a)
-    if isinstance(a, list):
-        return isinstance(b, list) and len(a) == len(b) and all(same_document(x, y) for x, y in zip(a, b))
-    if isinstance(a, float) or isinstance(b, float):
-        return type(a) in (int, float) and type(b) in (int, float) and a == b
-    return a == b and type(a) is type(b)
-
-
 FLAT = {"x": 2, "f": 2, "u": 3}
 finite = st.floats(allow_nan=True, allow_infinity=True, width=64)
 value = st.one_of(finite, st.integers(-2**40, 2**40), st.booleans(), st.text(max_size=8),
@@ -180,7 +167,7 @@ value = st.one_of(finite, st.integers(-2**40, 2**40), st.booleans(), st.text(max
                              value, min_size=1, max_size=8),
        second=st.dictionaries(st.sampled_from(["t", "seq", "x", "f", "pose", "mode", "u"]), value, max_size=8))
 def test_compiled_encoder_matches_the_generic_path_or_refuses(first, second):
-    """The 1 kHz fast path gives the generic path's document, and refuses
+    """The 1 kHz fast path gives the generic path's exact bytes, and refuses
     (ShapeMismatch) whatever it was not built for, NaN included."""
     enc = transcode.compile_encoder(first, FLAT)
     if enc is None:
@@ -190,10 +177,8 @@ def test_compiled_encoder_matches_the_generic_path_or_refuses(first, second):
             fast = enc(msg)
         except transcode.ShapeMismatch:
             continue
-        generic = json.loads(transcode.encode_json(transcode.jsonable(msg, FLAT)))
-        assert same_document(json.loads(fast, parse_constant=lambda c: pytest.fail(f"{c} passed the fast path")),
-                             generic)
-        assert list(json.loads(fast)) == list(generic)        # same fields in the same order
+        assert fast == transcode.encode_json(transcode.jsonable(msg, FLAT))
+        json.loads(fast, parse_constant=lambda c: pytest.fail(f"{c} passed the fast path"))
 
 
 def test_json_schema_names_optional_fields_the_first_message_lacks():

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import zenoh
 
-from conftest import BIN, REPO, client_config, free_port, zquery
+from conftest import BIN, REPO, free_port, zquery
 from decompgrind.bench.recorder import Traffic, encoded_batches, read_log
 from decompgrind.services.recorder import files
 from decompgrind.services.recorder.recording import Recorder

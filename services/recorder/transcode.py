@@ -203,8 +203,7 @@ def compile_encoder(first: dict, flat: dict[str, int] = {}) -> Callable[[dict], 
 
     Built from one message's field names and value types (numbers, strings,
     flags, short numeric lists), it formats the JSON with one %-template: the
-    same document as the generic path (numbers to 17 significant digits:
-    the same values).
+    same bytes as the generic path.
     For a message with other fields or types, or with a non-finite number,
     it raises ShapeMismatch and the caller takes the generic path. Returns
     None when the message holds anything else (arrays, maps, long lists):
@@ -218,9 +217,7 @@ def compile_encoder(first: dict, flat: dict[str, int] = {}) -> Callable[[dict], 
         checks.append(f"type({var}) is {type(value).__name__}")
         numbers.append(var)
         args.append(var)
-        # 17 significant digits round-trip every float64 exactly, and the
-        # fixed-width format is about three times cheaper than repr's shortest one
-        return "%.17g" if type(value) is float else "%d"
+        return "%r"     # what json writes: the shortest exact form
 
     for i, (name, value) in enumerate(first.items()):
         if not isinstance(name, str):
