@@ -107,6 +107,23 @@ def plane_basis_t(n: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return u, torch.linalg.cross(n, u)
 
 
+def surface_normals(points: np.ndarray, k: int = 12) -> np.ndarray:
+    """Unit normals of a surface cloud (local PCA; the sign does not matter here)."""
+    import open3d as o3d
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(k))
+    return np.asarray(pcd.normals)
+
+
+def surface_d2(q: torch.Tensor, p: torch.Tensor, n: torch.Tensor, r: float) -> torch.Tensor:
+    """Squared distance from q to the surface patch of sample p (unit normal
+    n, radius r): the normal offset, plus the tangential overshoot beyond r."""
+    d = q - p
+    a = (d * n).sum(-1)
+    b = ((d * d).sum(-1) - a * a).clamp(min=0).sqrt()
+    return a * a + (b - r).clamp(min=0) ** 2
+
+
 # --- the model ---------------------------------------------------------------
 
 @dataclass
@@ -118,6 +135,8 @@ class Terms:
     height: torch.Tensor    # (B, H): h_h, mm
     lead: torch.Tensor      # (B, H): max n_h.p over O_h (the leading face before cut h)
     cost: torch.Tensor      # (B,): the objective (csp)
+    forward: torch.Tensor   # (B, H): the Chamfer's mean over O_{h+1} of the distance to the target
+    backward: torch.Tensor  # (B, H): ... and its mean over the target of the distance to O_{h+1}
 
 
 class Problem:
@@ -147,10 +166,22 @@ class Problem:
         self.hull_vertices = T(hull.vertices)
         self.hull_edges = torch.as_tensor(hull.edges(), dtype=torch.long, device=dev)
 
-        # cloud -> target distances (fixed), target -> cloud sorted k-NN
-        self.d_cloud = T(shape.nearest_sq(cloud_p, target_p)[0][:, 0])
+        # Distances are to the sampled *surfaces* (docs/gcsp.md): the normal
+        # offset to the nearest sample's tangent plane, plus how far beyond the
+        # sample's own patch (radius ~ spacing) the point lies along it. On
+        # discrete samples alone the Chamfer's floor depends on how two sample
+        # grids happen to line up, by as much as the effects being compared.
+        self.target_normals_p = T(surface_normals(target_p))
+        self.target_r = 0.75 * math.sqrt(self.target_hull.area / len(target_p))
+        cloud_normals = T(surface_normals(cloud_p))
+        cloud_r = 0.75 * math.sqrt(hull.area / len(cloud_p))
+        _, idx = shape.nearest_sq(cloud_p, target_p)
+        self.d_cloud = surface_d2(self.cloud, self.target[idx[:, 0]], self.target_normals_p[idx[:, 0]], self.target_r)
+        # target -> cloud: the k nearest cloud samples of each target point
         d2, idx = shape.nearest_sq(target_p, cloud_p, k=int(cfg["knn"]))
-        self.knn_d2, self.knn_idx = T(d2), torch.as_tensor(idx, dtype=torch.long, device=dev)
+        self.knn_idx = torch.as_tensor(idx, dtype=torch.long, device=dev)
+        self.knn_d2 = surface_d2(self.target[:, None, :], self.cloud[self.knn_idx], cloud_normals[self.knn_idx], cloud_r)
+        self.knn_far = T(d2[:, -1])     # beyond the list: at least this far
 
         # grids over the hull's bounds (+ margin): hull signed distance, nearest targets
         lo, hi = hull.vertices.min(0), hull.vertices.max(0)
@@ -219,10 +250,7 @@ class Problem:
         if planes is not None and len(planes):
             n = np.asarray(planes, dtype=float)[:, :3]
             return n / np.linalg.norm(n, axis=1, keepdims=True)
-        import open3d as o3d
-        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.target_np))
-        pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(12))
-        nrm = np.asarray(pcd.normals)
+        nrm = self.target_normals_p.double().cpu().numpy()
         outward = ((self.target_np - self.target_np.mean(0)) * nrm).sum(1) < 0
         nrm[outward] *= -1
         bins = fibonacci_sphere(2000)
@@ -254,13 +282,13 @@ class Problem:
         return out.reshape(shape_)
 
     def target_d2(self, p: torch.Tensor) -> torch.Tensor:
-        """Squared distance to the nearest target point (among the cell's 8)."""
+        """Squared distance to the target surface, from the cell's 8 nearest samples."""
         idx = torch.round((p - self.grid_lo) / self.grid_g).long()
         dims = self.grid_dims
         idx = torch.minimum(idx.clamp(min=0), dims - 1)
         flat = (idx[..., 0] * dims[1] + idx[..., 1]) * dims[2] + idx[..., 2]
-        cand = self.target[self.cell_targets[flat]]          # (..., 8, 3)
-        return ((cand - p[..., None, :]) ** 2).sum(-1).min(-1).values
+        cand = self.cell_targets[flat]                           # (..., 8)
+        return surface_d2(p[..., None, :], self.target[cand], self.target_normals_p[cand], self.target_r).min(-1).values
 
     def support(self, n: torch.Tensor) -> torch.Tensor:
         """max over the target of n.t: a cut at x >= this removes no target."""
@@ -323,7 +351,7 @@ class Problem:
         kept_prev = torch.ones(B, s_cloud.shape[-1], dtype=torch.bool, device=self.device)
         occ_prev = self.vol_w.expand(B, -1)
         inf = torch.tensor(float("inf"), device=self.device)
-        out = {k: [] for k in ("chamfer", "removal", "volume", "height", "lead")}
+        out = {k: [] for k in ("chamfer", "removal", "volume", "height", "lead", "forward", "backward")}
         for j in range(H):
             # removal of cut j from O_j (before it)
             lead = torch.where(kept_prev, s_cloud[:, j], -inf).max(-1).values
@@ -343,7 +371,7 @@ class Problem:
             sum1 = (kept * self.d_cloud).sum(-1)
             cnt1 = kept.sum(-1).to(torch.float32)
             d_t = torch.where(kept[:, self.knn_idx], self.knn_d2, inf).min(-1).values   # (B, M)
-            d_t = torch.where(torch.isinf(d_t), self.knn_d2[:, -1], d_t)
+            d_t = torch.where(torch.isinf(d_t), self.knn_far, d_t)
             for i in range(j + 1):
                 others = [l for l in range(j + 1) if l != i]
                 present = faces[i][1]
@@ -355,10 +383,11 @@ class Problem:
                 sum1 = sum1 + (w * present * face_d2[i]).sum(-1)
                 cnt1 = cnt1 + (w * present).sum(-1)
                 d_t = torch.minimum(d_t, torch.where(p_in, gap[:, i] ** 2, inf))
-            chamfer = sum1 / cnt1.clamp(min=1e-9) + d_t.mean(-1)
+            forward, backward = sum1 / cnt1.clamp(min=1e-9), d_t.mean(-1)
+            chamfer = forward + backward
             kept_prev = kept
             for k, v in (("chamfer", chamfer), ("removal", removal), ("volume", volume),
-                         ("height", height), ("lead", lead)):
+                         ("height", height), ("lead", lead), ("forward", forward), ("backward", backward)):
                 out[k].append(v)
         st = {k: torch.stack(v, dim=1) for k, v in out.items()}
         cost = (st["chamfer"] + st["removal"]).mean(1)
@@ -371,8 +400,7 @@ class Problem:
 
     def current_error(self) -> float:
         """The model's d_CD(O_k, target), before any cut."""
-        d_t = self.knn_d2[:, 0]
-        return float(self.d_cloud.mean() + d_t.mean())
+        return float(self.d_cloud.mean() + self.knn_d2.min(-1).values.mean())
 
     # -- candidate limits
     def clamp_angles(self, theta: torch.Tensor, psi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

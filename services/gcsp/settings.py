@@ -26,7 +26,7 @@ DEFAULTS = {
     "refine_population": 48,
     "refine_iterations": 3,
     "refine_sigma": [2.0, 2.0, 0.2],   # initial spread: theta (deg), psi (deg), depth (mm)
-    "refine_margin": 0.002,        # a refined sequence must be this much (relative) better to be taken
+    "refine_margin": 0.01,         # a refined sequence must be this much (relative) better to be taken (docs/gcsp.md)
     "batch": 512,                  # sequences scored per batch
     # A replica of a planner pool shared by several cells (services/gcsp/pool.py):
     # serves gcsp/plan of `cells` ("*": every cell) only while it is idle.
