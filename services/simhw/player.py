@@ -60,6 +60,7 @@ class Player:
         self.trace = np.zeros((ticks, 7))
         self.done = threading.Event()
         self.answered = 0
+        self.last_sent: tuple[bytes, bytes] | None = None
         self.bad = 0
         self.x_ref: float | None = None
         self.lock = threading.Lock()
@@ -77,8 +78,14 @@ class Player:
                 return
             with self.lock:
                 k = msg["seq"]
-                if self.done.is_set() or k < self.answered:
-                    return        # a re-sent tick we already answered
+                if self.done.is_set():
+                    return
+                if k < self.answered:
+                    # simhw re-sent a tick we answered: our command was lost, send it again
+                    if k == self.answered - 1 and self.last_sent is not None and arm == 1:
+                        for pub, payload in zip(self.pubs, self.last_sent):
+                            pub.put(payload)
+                    return
                 pair = self.states.setdefault(k, [None, None])
                 pair[arm] = msg
                 if pair[0] is None or pair[1] is None:
@@ -100,8 +107,9 @@ class Player:
             self.done.set()
             return
         t = z["t"]
-        self.pubs[0].put(codec.encode({"t": t, "seq": k, **cl}))
-        self.pubs[1].put(codec.encode({"t": t, "seq": k, **cf}))
+        self.last_sent = (codec.encode({"t": t, "seq": k, **cl}), codec.encode({"t": t, "seq": k, **cf}))
+        for pub, payload in zip(self.pubs, self.last_sent):
+            pub.put(payload)
 
     def close(self) -> None:
         for s in self.subs:
