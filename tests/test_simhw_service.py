@@ -25,7 +25,7 @@ def play(router: str, seed: int, ticks: int, out) -> dict:
     """The scripted controller, as its own OS process."""
     cmd = [sys.executable, "-m", "decompgrind.services.simhw.player", "--connect", router,
            "--workpiece", "WP-S1", "--seed", str(seed), "--ticks", str(ticks), "--out", str(out)]
-    done = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300)
+    done = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr[-3000:]
     return np.load(out)
 

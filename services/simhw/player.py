@@ -59,6 +59,7 @@ class Player:
         self.states: dict[int, list] = {}
         self.trace = np.zeros((ticks, 7))
         self.done = threading.Event()
+        self.accepting = threading.Event()
         self.answered = 0
         self.last_sent: tuple[bytes, bytes] | None = None
         self.bad = 0
@@ -78,8 +79,8 @@ class Player:
                 return
             with self.lock:
                 k = msg["seq"]
-                if self.done.is_set():
-                    return
+                if self.done.is_set() or not self.accepting.is_set():
+                    return   # ticks from before our reset are not ours to answer
                 if k < self.answered:
                     # simhw re-sent a tick we answered: our command was lost, send it again
                     if k == self.answered - 1 and self.last_sent is not None and arm == 1:
@@ -119,7 +120,7 @@ class Player:
 
 
 def play(session: zenoh.Session, cell: str, workpiece: str, seed: int, ticks: int, speed_mm_s: float,
-         timeout_s: float = 600.0) -> tuple[np.ndarray, float]:
+         timeout_s: float = 45.0) -> tuple[np.ndarray, float]:
     """Reset simhw, answer ``ticks`` ticks; returns (trace, wall seconds)."""
     player = Player(session, cell, ticks, speed_mm_s)
     try:
@@ -128,8 +129,11 @@ def play(session: zenoh.Session, cell: str, workpiece: str, seed: int, ticks: in
         player.x_slow = -(workpieces.load(workpiece).bounds()[1][0] + 1.0) * 1e-3
         t0 = time.perf_counter()
         query(session, keys.key(cell, "hw/reset"), {"workpiece": workpiece, "seed": seed}, 30.0, "ResetReply")
+        # tick 0 may have gone out before the reply: simhw re-sends a waiting tick
+        player.accepting.set()
         if not player.done.wait(timeout_s):
-            raise TimeoutError(f"player: only {player.answered} of {ticks} ticks within {timeout_s} s")
+            raise TimeoutError(f"player: only {player.answered} of {ticks} ticks within {timeout_s} s "
+                               f"(holding half ticks {sorted(player.states)[:4]})")
         return player.trace, time.perf_counter() - t0
     finally:
         player.close()

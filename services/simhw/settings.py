@@ -5,7 +5,7 @@ Demo-Speed rows (docs/simhw.md, "Calibration"); the experiments refine them."""
 DEFAULTS = {
     "workpiece": "WP-S1",          # shipped name or path to a TOML file
     "stale_command_s": 0.05,       # wall clock: an older command brakes the arm (protective stop)
-    "lockstep_republish_s": 1.0,   # lockstep: re-send the waiting tick's states this often (late joiners); 0 = never
+    "lockstep_republish_s": 0.25,   # lockstep: re-send the waiting tick's states this often (late joiners); 0 = never
     "realtime": {"fifo_priority": 0, "cpus": [], "lock_memory": False},
     "arms": {
         "leader_mass_kg": 1.5,     # per controlled axis (UR3e at the tool, roughly)
