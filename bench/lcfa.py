@@ -1,7 +1,7 @@
 """`decompgrind bench lcfa`: one policy step of the paper-size LCFA policy on ONE CPU core.
 
-The process is pinned to one core with torch's and BLAS's thread pools
-capped at one thread. In the same run it times the fused step the service
+Torch's and BLAS's thread pools are capped at one thread (``--cpu N`` also
+pins the process to core N). In the same run it times the fused step the service
 uses on CPU (services/lcfa/step.py: one matrix-vector product per layer),
 the plain torch module stepped once per tick with its state carried (with
 oneDNN, torch's default, and without), and the service's whole per-state
@@ -102,11 +102,11 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--model", help="a checkpoint to time (default: random paper-size weights)")
     parser.add_argument("--hidden", type=int, default=lcfa_settings.DEFAULTS["hidden"])
     parser.add_argument("--layers", type=int, default=lcfa_settings.DEFAULTS["layers"])
-    parser.add_argument("--cpu", type=int, help="the core to run on (default: the last one allowed)")
+    parser.add_argument("--cpu", type=int, help="pin to this core (default: one thread, wherever the scheduler "
+                                                "puts it: pinned, a loaded core cannot be left)")
     args = parser.parse_args(argv)
 
-    cpu = args.cpu if args.cpu is not None else max(os.sched_getaffinity(0))
-    affinity = pin([cpu])
+    affinity = pin([args.cpu] if args.cpu is not None else [])
     threads = limit_threads(1)
     try:
         ckpt = load_checkpoint(args.model) if args.model else random_checkpoint(args.hidden, args.layers)

@@ -41,6 +41,8 @@ class TrainConfig:
     grad_clip: float = 1.0
     seed: int = 0
     device: str = "auto"
+    shift_mm: float = 0.0     # random offset of the normal position per sequence (see shift_positions)
+    input_noise: float = 0.0  # Gaussian noise on the inputs, in units of each input's spread
 
 
 @dataclass
@@ -93,6 +95,21 @@ class Loss:
         err = ((pred - z_l) * self.inv) ** 2
         err = err.mean(-1) * mask
         return err.sum(), int(mask.sum())
+
+
+def shift_positions(x: torch.Tensor, z_f: torch.Tensor, z_l: torch.Tensor, norm: Normalization, shift_m: float,
+                    rng: np.random.Generator) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Move each sequence along the normal axis by a random offset, follower
+    and leader alike. Contact physics does not depend on where along X the
+    belt is met, but a workpiece's height does: without this the policy can
+    tell the training workpieces apart by the absolute position alone and
+    applies the force it learned for one to any part of that height."""
+    offset = torch.as_tensor(rng.uniform(-shift_m, shift_m, size=(x.shape[0], 1)), dtype=x.dtype, device=x.device)
+    x, z_f, z_l = x.clone(), z_f.clone(), z_l.clone()
+    x[:, :, 0] += offset / float(norm.in_std[0])
+    z_f[:, :, 0] += offset
+    z_l[:, :, 0] += offset
+    return x, z_f, z_l
 
 
 def evaluate(net: LCFANet, data: Padded, loss: Loss) -> float:
@@ -153,6 +170,10 @@ def _train(ds: Dataset, arch: Architecture, cfg: TrainConfig, device: torch.devi
         for batch in np.array_split(rng.permutation(train.n), math.ceil(train.n / cfg.batch)):
             idx = torch.as_tensor(batch, device=device)
             x, z_f, z_l, mask = train.x[idx], train.z_f[idx], train.z_l[idx], train.mask[idx]
+            if cfg.shift_mm > 0:
+                x, z_f, z_l = shift_positions(x, z_f, z_l, ds.norm, cfg.shift_mm * 1e-3, rng)
+            if cfg.input_noise > 0:
+                x = x + cfg.input_noise * torch.randn_like(x)
             state = None
             for t0 in range(0, train.t_max, cfg.window):
                 sl = slice(t0, t0 + cfg.window)
@@ -226,6 +247,8 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--device", help="auto | cpu | cuda")
     parser.add_argument("--seed", type=int)
     parser.add_argument("--threads", type=int, help="torch threads (0: torch's default)")
+    parser.add_argument("--shift-mm", type=float, help="random normal-position offset per training sequence")
+    parser.add_argument("--input-noise", type=float, help="input noise in units of each input's spread")
     parser.add_argument("--residual", action="store_true",
                         help="skip the bilateral mirror where it explains z_l (lower open-loop loss, but the "
                              "closed loop copies the follower's force: see docs/lcfa.md)")
@@ -246,7 +269,8 @@ def main(argv: list[str]) -> int:
     tcfg = TrainConfig(window=pick(args.window, lc["window"]), epochs=pick(args.epochs, tc["epochs"]),
                        lr=pick(args.lr, tc["lr"]), batch=tc["batch"], patience=pick(args.patience, tc["patience"]),
                        grad_clip=tc["grad_clip"], seed=pick(args.seed, tc["seed"]),
-                       device=pick(args.device, lc["device"]))
+                       device=pick(args.device, lc["device"]), shift_mm=pick(args.shift_mm, tc["shift_mm"]),
+                       input_noise=pick(args.input_noise, tc["input_noise"]))
     threads = pick(args.threads, tc["threads"])
     if threads > 0:
         torch.set_num_threads(threads)
@@ -269,6 +293,9 @@ def main(argv: list[str]) -> int:
         if not ds.val:
             print("warning: a single episode: the validation loss is measured on the training data",
                   file=sys.stderr)
+    if tcfg.shift_mm > 0:   # the policy was trained to answer positions this much further out
+        ds.output_lo[0] -= tcfg.shift_mm * 1e-3
+        ds.output_hi[0] += tcfg.shift_mm * 1e-3
     result = train_policy(ds, arch, tcfg, None if args.quiet else _progress_printer())
     training = {"val_loss": result.val_loss, "train_loss": result.train_loss, "best_epoch": result.best_epoch,
                 "epochs_run": result.epochs_run, "stopped_early": result.stopped_early, "seconds": result.seconds,
