@@ -79,6 +79,7 @@ class Hull:
     planes: np.ndarray        # (F, 4) unit outward normal, offset
     volume: float             # mm^3
     area: float               # mm^2
+    facet_areas: np.ndarray   # (F,) mm^2, one per plane
 
     def signed_distance(self, p: np.ndarray) -> np.ndarray:
         """max over facets of n.p - d: <= 0 inside; exact distance outside
@@ -129,7 +130,7 @@ def convex_hull(points: np.ndarray) -> Hull:
     orient = np.sign(((a - centroid) * cross).sum(1))
     volume = float(abs((signed * orient).sum()))
     return Hull(vertices=v, triangles=t, planes=np.column_stack([n, d]), volume=volume,
-                area=float(area2.sum() / 2))
+                area=float(area2.sum() / 2), facet_areas=area2[keep] / 2)
 
 
 def volume(points: np.ndarray) -> float:

@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import math
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -53,6 +54,21 @@ class PlanError(ValueError):
 
 
 # --- small helpers -----------------------------------------------------------
+
+@contextmanager
+def torch_threads(n: int):
+    """Run with n intra-op threads (0: leave torch's choice), restoring after.
+    One thread is the default: on a loaded 2-core machine torch's second
+    thread costs up to 10x in spin-waits (docs/gcsp.md)."""
+    before = torch.get_num_threads()
+    if n and n != before:
+        torch.set_num_threads(int(n))
+    try:
+        yield
+    finally:
+        if n and n != before:
+            torch.set_num_threads(before)
+
 
 def pick_device(name: str) -> torch.device:
     if name == "auto":
@@ -107,6 +123,29 @@ def plane_basis_t(n: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return u, torch.linalg.cross(n, u)
 
 
+_BINS = None
+
+
+def bounding_planes(hull: shape.Hull, n_bins: int = 2000) -> np.ndarray:
+    """The hull's facets merged by direction: facets whose normals fall in one
+    cell of a 2000-cell sphere (about 4.5 deg) become one plane, the
+    area-weighted mean normal at the hull's support offset. The result
+    contains the hull and is within R (1 - cos 2.3 deg) (0.01 mm at R = 12 mm)
+    of it where the surface curves; a noisy flat face becomes one plane. A
+    cylinder's 1000+ facets shrink to ~150, which is what the signed-distance
+    grid costs (cells x planes)."""
+    global _BINS
+    if _BINS is None or len(_BINS) != n_bins:
+        _BINS = fibonacci_sphere(n_bins)
+    n, v = hull.planes[:, :3], hull.vertices
+    which = np.argmax(n @ _BINS.T, axis=1)
+    sums = np.zeros((n_bins, 3))
+    np.add.at(sums, which, n * hull.facet_areas[:, None])
+    used = np.unique(which)
+    normals = sums[used] / np.linalg.norm(sums[used], axis=1, keepdims=True)
+    return np.column_stack([normals, (v @ normals.T).max(axis=0)])
+
+
 def surface_normals(points: np.ndarray, k: int = 12) -> np.ndarray:
     """Unit normals of a surface cloud (local PCA; the sign does not matter here)."""
     import open3d as o3d
@@ -139,30 +178,103 @@ class Terms:
     backward: torch.Tensor  # (B, H): ... and its mean over the target of the distance to O_{h+1}
 
 
+@dataclass
+class TargetModel:
+    """What depends on the target alone: built once per target and kept
+    (an episode plans every update against the same target)."""
+    hull: shape.Hull               # its support function bounds every cut
+    points: torch.Tensor           # (M, 3) thinned target samples
+    normals: torch.Tensor          # (M, 3) their surface normals
+    radius: float                  # a sample's patch radius (~ spacing)
+    vertices: torch.Tensor         # hull vertices, for the support function
+    grid_lo: torch.Tensor          # nearest-sample grid over the target's box + margin
+    grid_g: float
+    grid_dims: torch.Tensor
+    cell_targets: torch.Tensor     # (cells, 8) nearest samples of each cell centre
+    face_normals: np.ndarray       # (F, 3) directions of the target's flat faces
+
+
+_TARGETS: dict = {}
+
+
+def clear_target_cache() -> None:
+    _TARGETS.clear()
+
+
+def target_model(target: np.ndarray, planes: np.ndarray | None, cfg: dict, device: torch.device) -> TargetModel:
+    key = (hash(np.ascontiguousarray(target).tobytes()), None if planes is None else np.asarray(planes).tobytes(),
+           cfg["max_target_points"], cfg["grid_cells"], str(device))
+    if key in _TARGETS:
+        return _TARGETS[key]
+    T = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32, device=device)  # noqa: E731
+    hull = shape.convex_hull(target)
+    target_p = thin(target, int(cfg["max_target_points"]))
+    normals = surface_normals(target_p)
+    lo, hi = target.min(0), target.max(0)
+    margin = 0.15 * float((hi - lo).max())
+    lo, hi = lo - margin, hi + margin
+    g = (float(np.prod(hi - lo)) / float(cfg["grid_cells"])) ** (1 / 3)
+    dims = np.maximum(np.ceil((hi - lo) / g).astype(int) + 1, 2)
+    axes = [lo[i] + g * np.arange(dims[i]) for i in range(3)]
+    centres = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    _, nn_idx = shape.nearest_sq(centres, target_p, k=8)
+    model = TargetModel(
+        hull=hull, points=T(target_p), normals=T(normals), radius=0.75 * math.sqrt(hull.area / len(target_p)),
+        vertices=T(hull.vertices), grid_lo=T(lo), grid_g=g, grid_dims=torch.as_tensor(dims, device=device),
+        cell_targets=torch.as_tensor(nn_idx, dtype=torch.long, device=device),
+        face_normals=face_directions(target_p, normals, planes))
+    if len(_TARGETS) >= 4:
+        _TARGETS.pop(next(iter(_TARGETS)))
+    _TARGETS[key] = model
+    return model
+
+
+def face_directions(points: np.ndarray, normals: np.ndarray, planes: np.ndarray | None) -> np.ndarray:
+    """Directions of the target's flat faces: the given planes, or the
+    sample normals binned on a sphere and averaged."""
+    if planes is not None and len(planes):
+        n = np.asarray(planes, dtype=float)[:, :3]
+        return n / np.linalg.norm(n, axis=1, keepdims=True)
+    nrm = np.array(normals, dtype=float)
+    inward = ((points - points.mean(0)) * nrm).sum(1) < 0
+    nrm[inward] *= -1
+    bins = fibonacci_sphere(2000)
+    which = np.argmax(nrm @ bins.T, axis=1)
+    counts = np.bincount(which, minlength=len(bins))
+    chosen: list[np.ndarray] = []
+    min_count = max(5, int(0.01 * len(nrm)))
+    cos_merge = math.cos(math.radians(10))
+    for b in np.argsort(-counts)[:200]:
+        if counts[b] < min_count:
+            break
+        m = nrm[(nrm @ bins[b]) > cos_merge].mean(0)
+        m /= np.linalg.norm(m)
+        if all(float(m @ c) < cos_merge for c in chosen):
+            chosen.append(m)
+    return np.array(chosen) if chosen else np.zeros((0, 3))
+
+
 class Problem:
     """Everything that depends only on the observed cloud and the target."""
 
     def __init__(self, cloud: np.ndarray, target: np.ndarray, cfg: dict, device: torch.device | str = "cpu",
                  target_planes: np.ndarray | None = None):
         self.cfg = cfg
-        self.device = torch.device(device)
+        self.device = dev = torch.device(device)
         cloud, target = self._validate(cloud, target, cfg)
         self.k_c = float(cfg["k_c"])
         self.tol = float(cfg["target_tolerance_mm"])
-        dev, f32 = self.device, torch.float32
+        tm = self.tm = target_model(target, target_planes, cfg, dev)
+        self.target, self.target_normals_p, self.target_r = tm.points, tm.normals, tm.radius
+        self.target_vertices, self.target_normals = tm.vertices, tm.face_normals
+        self.target_np = tm.points.double().cpu().numpy()
 
-        # the target: its hull gives the exact support function (no-cut-into-target bound)
-        self.target_hull = shape.convex_hull(target)
-        self.target_full = target
-        target_p = thin(target, int(cfg["max_target_points"]))
         cloud_p = thin(cloud, int(cfg["max_cloud_points"]))
         self.hull = hull = shape.convex_hull(cloud_p)
-        self.cloud_np, self.target_np = cloud_p, target_p
+        self.cloud_np = cloud_p
         self.rho = len(cloud_p) / hull.area   # cloud points per mm^2 of surface
-
-        T = lambda a: torch.as_tensor(np.asarray(a), dtype=f32, device=dev)  # noqa: E731
-        self.cloud, self.target = T(cloud_p), T(target_p)
-        self.target_vertices = T(self.target_hull.vertices)
+        T = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32, device=dev)  # noqa: E731
+        self.cloud = T(cloud_p)
         self.hull_vertices = T(hull.vertices)
         self.hull_edges = torch.as_tensor(hull.edges(), dtype=torch.long, device=dev)
 
@@ -171,47 +283,39 @@ class Problem:
         # sample's own patch (radius ~ spacing) the point lies along it. On
         # discrete samples alone the Chamfer's floor depends on how two sample
         # grids happen to line up, by as much as the effects being compared.
-        self.target_normals_p = T(surface_normals(target_p))
-        self.target_r = 0.75 * math.sqrt(self.target_hull.area / len(target_p))
         cloud_normals = T(surface_normals(cloud_p))
         cloud_r = 0.75 * math.sqrt(hull.area / len(cloud_p))
-        _, idx = shape.nearest_sq(cloud_p, target_p)
+        _, idx = shape.nearest_sq(cloud_p, self.target_np)
         self.d_cloud = surface_d2(self.cloud, self.target[idx[:, 0]], self.target_normals_p[idx[:, 0]], self.target_r)
         # target -> cloud: the k nearest cloud samples of each target point
-        d2, idx = shape.nearest_sq(target_p, cloud_p, k=int(cfg["knn"]))
+        d2, idx = shape.nearest_sq(self.target_np, cloud_p, k=int(cfg["knn"]))
         self.knn_idx = torch.as_tensor(idx, dtype=torch.long, device=dev)
         self.knn_d2 = surface_d2(self.target[:, None, :], self.cloud[self.knn_idx], cloud_normals[self.knn_idx], cloud_r)
         self.knn_far = T(d2[:, -1])     # beyond the list: at least this far
 
-        # grids over the hull's bounds (+ margin): hull signed distance, nearest targets
+        # the hull's signed distance on a grid over its bounds (+ margin)
         lo, hi = hull.vertices.min(0), hull.vertices.max(0)
         g = (float(np.prod(hi - lo)) / float(cfg["grid_cells"])) ** (1 / 3)
         lo, hi = lo - 2 * g, hi + 2 * g
         dims = np.maximum(np.ceil((hi - lo) / g).astype(int) + 1, 2)
         self.grid_lo, self.grid_g, self.grid_dims = T(lo), g, torch.as_tensor(dims, device=dev)
-        axes = [lo[i] + g * np.arange(dims[i]) for i in range(3)]
-        centres = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-        planes = T(hull.planes)
-        c_t = T(centres)
-        sdf = torch.empty(len(centres), dtype=f32, device=dev)
+        axes = [T(lo[i] + g * np.arange(dims[i])) for i in range(3)]
+        centres = torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, 3)
+        planes = T(bounding_planes(hull))
+        sdf = torch.empty(len(centres), dtype=torch.float32, device=dev)
         for s in range(0, len(centres), 8192):   # chunks: cells x facets at once would be large
-            blk = c_t[s:s + 8192]
-            sdf[s:s + 8192] = (blk @ planes[:, :3].T - planes[:, 3]).max(dim=1).values
+            sdf[s:s + 8192] = (centres[s:s + 8192] @ planes[:, :3].T - planes[:, 3]).max(dim=1).values
         self.sdf_grid = sdf.reshape(*dims.tolist())[None, None]    # (1, 1, nx, ny, nz)
-        _, nn_idx = shape.nearest_sq(centres, target_p, k=8)
-        self.cell_targets = torch.as_tensor(nn_idx, dtype=torch.long, device=dev)   # (cells, 8)
 
         # interior samples for V, each with its inside fraction
         gv = (hull.volume / float(cfg["volume_samples"])) ** (1 / 3)
-        axes = [np.arange(lo[i] + gv / 2, hi[i], gv) for i in range(3)]
-        pts = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-        sd = hull.signed_distance(pts)
+        axes = [T(np.arange(lo[i] + gv / 2, hi[i], gv)) for i in range(3)]
+        pts = torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, 3)
+        sd = (pts @ planes[:, :3].T - planes[:, 3]).max(dim=1).values
         keep = sd < gv
-        self.vol_pts = T(pts[keep])
-        self.vol_w = T(np.clip(0.5 - sd[keep] / gv, 0.0, 1.0))
+        self.vol_pts = pts[keep]
+        self.vol_w = (0.5 - sd[keep] / gv).clamp(0.0, 1.0)
         self.vol_g = gv
-
-        self.target_normals = self._target_normals(target, target_planes)
         self.evaluations = 0
 
     @staticmethod
@@ -237,38 +341,11 @@ class Problem:
                 f"points lie outside the cloud's bounds by more than {tol} mm (up to {out.max():.2f} mm); "
                 f"cloud bounds {lo.round(2).tolist()}..{hi.round(2).tolist()}, target bounds "
                 f"{target.min(0).round(2).tolist()}..{target.max(0).round(2).tolist()}")
-        try:
-            shape.convex_hull(cloud)
-            shape.convex_hull(target)
-        except shape.ShapeError as exc:
-            raise PlanError(str(exc)) from None
+        for name, arr in (("cloud", cloud), ("target", target)):
+            span = arr.max(0) - arr.min(0)
+            if (span < 1e-3).any():
+                raise PlanError(f"{name}: flat (extent {span.round(4).tolist()} mm): it spans no volume")
         return cloud, target
-
-    def _target_normals(self, target: np.ndarray, planes: np.ndarray | None) -> np.ndarray:
-        """Directions of the target's flat faces: the given planes, or normals
-        estimated from the points, binned on a sphere and averaged."""
-        if planes is not None and len(planes):
-            n = np.asarray(planes, dtype=float)[:, :3]
-            return n / np.linalg.norm(n, axis=1, keepdims=True)
-        nrm = self.target_normals_p.double().cpu().numpy()
-        outward = ((self.target_np - self.target_np.mean(0)) * nrm).sum(1) < 0
-        nrm[outward] *= -1
-        bins = fibonacci_sphere(2000)
-        which = np.argmax(nrm @ bins.T, axis=1)
-        counts = np.bincount(which, minlength=len(bins))
-        order = np.argsort(-counts)
-        chosen: list[np.ndarray] = []
-        min_count = max(5, int(0.01 * len(nrm)))
-        cos_merge = math.cos(math.radians(10))
-        for b in order[:200]:
-            if counts[b] < min_count:
-                break
-            members = nrm[(nrm @ bins[b]) > cos_merge]
-            m = members.mean(0)
-            m /= np.linalg.norm(m)
-            if all(float(m @ c) < cos_merge for c in chosen):
-                chosen.append(m)
-        return np.array(chosen) if chosen else np.zeros((0, 3))
 
     # -- lookups
     def _norm_coords(self, p: torch.Tensor) -> torch.Tensor:
@@ -283,11 +360,12 @@ class Problem:
 
     def target_d2(self, p: torch.Tensor) -> torch.Tensor:
         """Squared distance to the target surface, from the cell's 8 nearest samples."""
-        idx = torch.round((p - self.grid_lo) / self.grid_g).long()
-        dims = self.grid_dims
+        tm = self.tm
+        idx = torch.round((p - tm.grid_lo) / tm.grid_g).long()
+        dims = tm.grid_dims
         idx = torch.minimum(idx.clamp(min=0), dims - 1)
         flat = (idx[..., 0] * dims[1] + idx[..., 1]) * dims[2] + idx[..., 2]
-        cand = self.cell_targets[flat]                           # (..., 8)
+        cand = tm.cell_targets[flat]                             # (..., 8)
         return surface_d2(p[..., None, :], self.target[cand], self.target_normals_p[cand], self.target_r).min(-1).values
 
     def support(self, n: torch.Tensor) -> torch.Tensor:
@@ -470,24 +548,27 @@ def _useful(problem: Problem, n: torch.Tensor) -> torch.Tensor:
     return problem.place(n) < hi - 1e-3
 
 
-def _sequences(problem: Problem, cand: torch.Tensor, H: int, beam: int) -> tuple[torch.Tensor, torch.Tensor, Terms]:
-    """Beam search over sequences of candidate normals, each cut touching the
-    target. With H = 2 and beam = len(cand): every ordered pair."""
-    C = len(cand)
-    seqs = torch.arange(C, device=problem.device)[:, None]
+def _sequences(problem: Problem, first: torch.Tensor, pool: torch.Tensor, H: int, beam: int
+               ) -> tuple[torch.Tensor, torch.Tensor, Terms]:
+    """Beam search over sequences of cuts, each touching the target: the
+    first cut from ``first``, every later one from ``pool``; the best
+    ``beam`` prefixes are extended at each depth."""
+    dirs = torch.cat([first, pool])
+    seqs = torch.arange(len(first), device=problem.device)[:, None]
+    later = torch.arange(len(first), len(dirs), device=problem.device)
     for depth in range(1, H):
-        a = seqs.repeat_interleave(C, 0)
-        b = torch.arange(C, device=problem.device).repeat(len(seqs))[:, None]
+        a = seqs.repeat_interleave(len(later), 0)
+        b = later.repeat(len(seqs))[:, None]
         ext = torch.cat([a, b], 1)
-        ext = ext[(ext[:, -1:] != ext[:, :-1]).all(1)]    # the same cut twice is a no-op
-        n = cand[ext]
-        x = problem.place(n)
+        # the same direction twice is a no-op
+        same = (dirs[ext[:, -1:]] * dirs[ext[:, :-1]]).sum(-1) > 1 - 1e-6
+        ext = ext[~same.any(1)]
         if depth < H - 1:
-            terms = problem.evaluate_batched(n, x)
+            terms = problem.evaluate_batched(dirs[ext], problem.place(dirs[ext]))
             seqs = ext[torch.argsort(terms.cost)[:beam]]
         else:
             seqs = ext
-    n = cand[seqs]
+    n = dirs[seqs]
     x = problem.place(n)
     return n, x, problem.evaluate_batched(n, x)
 
@@ -540,7 +621,7 @@ def _pick(n: torch.Tensor, x: torch.Tensor, terms: Terms, i: torch.Tensor):
     return n[i], x[i], Terms(**{k: getattr(terms, k)[i] for k in Terms.__dataclass_fields__})
 
 
-def search(problem: Problem, H: int, seed: int, directions: int, candidates: int, refine_starts: int,
+def search(problem: Problem, H: int, seed: int, directions: int, candidates: int, first: int, refine_starts: int,
            population: int, iterations: int, margin: float) -> tuple[torch.Tensor, torch.Tensor, Terms]:
     cfg = problem.cfg
     gen = torch.Generator().manual_seed(int(seed))
@@ -551,14 +632,25 @@ def search(problem: Problem, H: int, seed: int, directions: int, candidates: int
         _, hi = problem.cloud_extent(n)
         return n, hi, problem.evaluate(n, hi)
     singles = problem.evaluate_batched(cand[:, None], problem.place(cand[:, None]))
-    top = _nms(cand, torch.argsort(singles.cost), candidates, float(cfg["suppress_deg"]))
-    top_n = cand[top]
-    if H == 1 or len(top_n) < 2:   # one useful direction: later cuts repeat it (no-ops)
-        n = top_n[:, None].expand(-1, H, 3)
+    order = torch.argsort(singles.cost)
+    suppress = float(cfg["suppress_deg"])
+    top = _nms(cand, order, candidates, suppress)
+    firsts = cand[top[:first]]
+    # Later cuts also from every target face: one face can dominate the single
+    # cuts' ranking (all of the best singles are variants of it), while the
+    # best second cut is the one that looked small alone.
+    faces = torch.as_tensor(problem.target_normals, dtype=cand.dtype, device=cand.device).reshape(-1, 3)
+    faces = faces[problem.within_limits(faces)] if len(faces) else faces
+    faces = faces[_useful(problem, faces)] if len(faces) else faces
+    pool = torch.cat([faces, cand[top]])
+    keep = _nms(pool, torch.arange(len(pool), device=pool.device), len(pool), 1.0)
+    pool = pool[keep]
+    if H == 1 or len(pool) < 2:   # one useful direction: later cuts repeat it (no-ops)
+        n = cand[top][:, None].expand(-1, H, 3)
         x = problem.place(n)
         terms = problem.evaluate_batched(n, x)
     else:
-        n, x, terms = _sequences(problem, top_n, H, beam=len(top_n))
+        n, x, terms = _sequences(problem, firsts, pool, H, beam=len(firsts))
     order = torch.argsort(terms.cost)
     candidate = _pick(n, x, terms, order[:1])
     refined = []
@@ -585,9 +677,10 @@ def plan(problem: Problem, horizon: int | None = None, seed: int = 0) -> Plan:
     t0 = time.perf_counter()
     cfg = problem.cfg
     H = int(horizon or cfg["horizon"])
-    n, x, terms = search(problem, H, seed, int(cfg["directions"]), int(cfg["candidates"]),
-                         int(cfg["refine_starts"]), int(cfg["refine_population"]), int(cfg["refine_iterations"]),
-                         float(cfg["refine_margin"]))
+    with torch_threads(int(cfg["threads"])):
+        n, x, terms = search(problem, H, seed, int(cfg["directions"]), int(cfg["candidates"]),
+                             int(cfg["first_candidates"]), int(cfg["refine_starts"]), int(cfg["refine_population"]),
+                             int(cfg["refine_iterations"]), float(cfg["refine_margin"]))
     return _finish(problem, n, x, terms, t0, {"search": "fast"})
 
 
@@ -598,24 +691,50 @@ def reference_plan(problem: Problem, horizon: int | None = None, seed: int = 0, 
     t0 = time.perf_counter()
     cfg = problem.cfg
     H = int(horizon or cfg["horizon"])
-    results = [search(problem, H, seed, scale * int(cfg["directions"]), 3 * int(cfg["candidates"]),
-                      4 * int(cfg["refine_starts"]), scale * int(cfg["refine_population"]),
-                      3 * int(cfg["refine_iterations"]), margin=0.0)]
-    gen = torch.Generator().manual_seed(int(seed) + 1)
-    t0r, t1r = (math.radians(v) for v in cfg["theta_range_deg"])
-    p0r, p1r = (math.radians(v) for v in cfg["psi_range_deg"])
-    for _ in range(scale // 2):
-        th = torch.rand(H, generator=gen) * (t1r - t0r) + t0r
-        ps = torch.rand(H, generator=gen) * (p1r - p0r) + p0r
-        results.append(_cem(problem, th.to(problem.device), ps.to(problem.device),
-                            torch.zeros(H, device=problem.device), [30.0, 30.0, 2.0],
-                            scale * int(cfg["refine_population"]), 6 * int(cfg["refine_iterations"]), gen))
+    with torch_threads(int(cfg["threads"])):
+        results = [search(problem, H, seed, scale * int(cfg["directions"]), 3 * int(cfg["candidates"]),
+                          3 * int(cfg["candidates"]), 4 * int(cfg["refine_starts"]), scale * int(cfg["refine_population"]),
+                          3 * int(cfg["refine_iterations"]), margin=0.0)]
+        gen = torch.Generator().manual_seed(int(seed) + 1)
+        t0r, t1r = (math.radians(v) for v in cfg["theta_range_deg"])
+        p0r, p1r = (math.radians(v) for v in cfg["psi_range_deg"])
+        for _ in range(scale // 2):
+            th = torch.rand(H, generator=gen) * (t1r - t0r) + t0r
+            ps = torch.rand(H, generator=gen) * (p1r - p0r) + p0r
+            results.append(_cem(problem, th.to(problem.device), ps.to(problem.device),
+                                torch.zeros(H, device=problem.device), [30.0, 30.0, 2.0],
+                                scale * int(cfg["refine_population"]), 6 * int(cfg["refine_iterations"]), gen))
     n, x, terms = _best(results)
     return _finish(problem, n, x, terms, t0, {"search": "reference"})
 
 
+def cem_plan(problem: Problem, horizon: int | None = None, seed: int = 0, starts: int = 2, population: int = 48,
+             iterations: int = 3) -> Plan:
+    """Plain CEM from broad random starts, without the target's face
+    normals: the baseline the search is compared with (docs/gcsp.md)."""
+    t0 = time.perf_counter()
+    cfg = problem.cfg
+    H = int(horizon or cfg["horizon"])
+    gen = torch.Generator().manual_seed(int(seed))
+    t0r, t1r = (math.radians(v) for v in cfg["theta_range_deg"])
+    p0r, p1r = (math.radians(v) for v in cfg["psi_range_deg"])
+    results = []
+    with torch_threads(int(cfg["threads"])):
+        for _ in range(starts):
+            th = torch.rand(H, generator=gen) * (t1r - t0r) + t0r
+            ps = torch.rand(H, generator=gen) * (p1r - p0r) + p0r
+            results.append(_cem(problem, th.to(problem.device), ps.to(problem.device),
+                                torch.zeros(H, device=problem.device), [30.0, 30.0, 2.0], population, iterations, gen))
+    n, x, terms = _best(results)
+    return _finish(problem, n, x, terms, t0, {"search": "cem"})
+
+
 def make_problem(cloud: np.ndarray, target: np.ndarray, cfg: dict, target_planes: np.ndarray | None = None) -> Problem:
-    return Problem(cloud, target, cfg, pick_device(cfg["device"]), target_planes)
+    with torch_threads(int(cfg["threads"])):
+        try:
+            return Problem(cloud, target, cfg, pick_device(cfg["device"]), target_planes)
+        except shape.ShapeError as exc:   # e.g. a cloud on one tilted plane: no solid to cut
+            raise PlanError(str(exc)) from None
 
 
 def exact_terms(cloud: np.ndarray, target: np.ndarray, planes: np.ndarray, cfg: dict) -> dict:
@@ -644,8 +763,9 @@ def plan_update(cloud: np.ndarray, target: np.ndarray, cfg: dict, horizon: int |
     """One GCSP update as the service runs it: precompute, search, and report
     the chosen plan's terms with the exact model. ``plan_s`` covers it all."""
     t0 = time.perf_counter()
-    problem = make_problem(cloud, target, cfg, target_planes)
-    p = plan(problem, horizon, seed)
+    with torch_threads(int(cfg["threads"])):
+        problem = make_problem(cloud, target, cfg, target_planes)
+        p = plan(problem, horizon, seed)
     exact = exact_terms(cloud, target, p.planes, cfg)
     p.extra.update(model_chamfer=p.chamfer.tolist(), model_removal=p.removal.tolist(), model_cost=p.cost)
     p.chamfer, p.removal, p.volume, p.height, p.lead = (exact[k] for k in ("chamfer", "removal", "volume", "height", "lead"))

@@ -16,7 +16,6 @@ import logging
 import threading
 
 import numpy as np
-import torch
 
 from decompgrind.shared.runtime import Node, ReplyError
 
@@ -47,8 +46,6 @@ def reply_message(p: planner.Plan) -> dict:
 
 def run(node: Node) -> None:
     cfg = node.cfg
-    if cfg["threads"]:
-        torch.set_num_threads(int(cfg["threads"]))
     device = planner.pick_device(cfg["device"])
     lock = threading.Lock()
     stats = {"plans": 0, "failed": 0, "last_plan_s": None, "device": str(device)}

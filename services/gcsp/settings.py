@@ -1,7 +1,7 @@
 """gcsp settings: the MPC (csp) with cost (cost), its search and its limits."""
 DEFAULTS = {
     "device": "auto",              # auto (cuda when available) | cpu | cuda
-    "threads": 0,                  # torch CPU threads (0: torch's default)
+    "threads": 1,                  # torch CPU threads while planning (0: torch's default; docs/gcsp.md)
     "horizon": 2,                  # H: cuts planned per update
     "k_c": 1.0e-4,                 # removal-cost constant in eta = k_c V / h (V mm^3, h mm; docs/gcsp.md)
     # candidate limits: the belt and the follower's reach. n = (cos psi cos theta,
@@ -17,14 +17,15 @@ DEFAULTS = {
     "grid_cells": 40000,           # cells of the hull-distance and target-nearest grids
     "volume_samples": 6000,        # interior samples for the removed volume
     "face_samples": 20,            # cut-face grid points per side
-    "knn": 16,                     # cloud neighbours kept per target point
+    "knn": 8,                      # cloud neighbours kept per target point
     # search (docs/gcsp.md)
-    "directions": 96,              # Fibonacci directions added to the target's face normals
-    "candidates": 12,              # best single cuts kept (after suppressing near duplicates)
+    "directions": 64,              # Fibonacci directions (hemisphere) added to the target's face normals
+    "candidates": 10,              # best single cuts kept (after suppressing near duplicates)
+    "first_candidates": 6,         # of which the best are tried first; later cuts: those and the target's faces
     "suppress_deg": 8.0,           # near-duplicate angle for that suppression
     "refine_starts": 2,            # best sequences refined locally
-    "refine_population": 48,
-    "refine_iterations": 3,
+    "refine_population": 32,
+    "refine_iterations": 2,
     "refine_sigma": [2.0, 2.0, 0.2],   # initial spread: theta (deg), psi (deg), depth (mm)
     "refine_margin": 0.01,         # a refined sequence must be this much (relative) better to be taken (docs/gcsp.md)
     "batch": 512,                  # sequences scored per batch
