@@ -36,6 +36,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -307,9 +308,10 @@ class Lab:
                 "--seed", str(seed), "--cell", self.cell, "--endpoint", self.endpoint("ops"), "--json", *extra]
 
     def grind(self, workpiece: str, method: str, seed: int = 0, *extra: str, timeout: float = 900) -> dict:
-        proc = subprocess.run(self.grind_cmd(workpiece, method, seed, *extra), cwd=REPO, capture_output=True,
-                              text=True, timeout=timeout)
-        return grind_output(proc.stdout, proc.stderr, proc.returncode)
+        return self.start_grind(workpiece, method, seed, *extra).result(timeout)
+
+    def start_grind(self, workpiece: str, method: str, seed: int = 0, *extra: str) -> "Grind":
+        return Grind(self.grind_cmd(workpiece, method, seed, *extra))
 
     def log(self, service: str) -> str:
         path = self.logs / self.host_of(service).host / f"{service}.log"
@@ -333,6 +335,43 @@ class Lab:
         self.close()
 
 
+class Grind:
+    """`decompgrind grind` running in the background."""
+
+    def __init__(self, cmd: list[str]):
+        self.proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+    def result(self, timeout: float = 900) -> dict:
+        try:
+            out, err = self.proc.communicate(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            out, err = self.proc.communicate()
+            return {"returncode": None, "error": f"still running after {timeout} s: {err[-2000:]}"}
+        return grind_output(out, err, self.proc.returncode)
+
+    def kill(self) -> None:
+        """Stop it as Ctrl-C does: a one-host run then stops its own process
+        set (SIGKILL only when that does not happen)."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.communicate(timeout=30)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.communicate()
+
+
+def one_host_grind(workpiece: str, method: str, seed: int, overrides: list[str], log_dir: Path,
+                   *extra: str) -> Grind:
+    """The same episode on one host: the command's own process set on loopback."""
+    cmd = [str(BIN), "grind", "--workpiece", workpiece, "--method", method, "--seed", str(seed), "--json",
+           "--log-dir", str(log_dir), *extra]
+    for item in overrides:
+        cmd += ["--set", item]
+    return Grind(cmd)
+
+
 def grind_output(stdout: str, stderr: str, returncode: int) -> dict:
     """The JSON result `decompgrind grind --json` printed, with its exit code
     (and the error text when it printed none)."""
@@ -349,38 +388,28 @@ def comparable(result: dict) -> dict:
     return {k: v for k, v in result.items() if k not in ("wall_s", "returncode")}
 
 
-class Tap:
-    """The test's ear on the bus: decoded samples of some keys and the
-    liveliness of the cell's services, each with its wall arrival time."""
+class Heard:
+    """What a listener heard: decoded samples per relative key and the
+    liveliness changes of the cell's services, each with its arrival time
+    (time.monotonic, the same clock in every namespace)."""
 
-    def __init__(self, session: zenoh.Session, cell: str, rels: list[str]):
-        self.cell = cell
+    def __init__(self, rels: list[str]):
         self.samples: dict[str, list[tuple[float, dict]]] = {rel: [] for rel in rels}
         self.alive: list[tuple[float, str, bool]] = []
         self.cond = threading.Condition()
-        self._subs = [session.declare_subscriber(keys.key(cell, rel), self._on(rel)) for rel in rels]
-        self._subs.append(session.liveliness().declare_subscriber(
-            keys.key(cell, "alive/*"), self._on_alive, history=True))
 
-    def _on(self, rel: str):
-        def on_sample(sample: zenoh.Sample) -> None:
-            try:
-                msg = codec.decode(sample.payload.to_bytes())
-            except codec.BadMessage:
-                return
-            with self.cond:
-                self.samples[rel].append((time.monotonic(), msg))
-                self.cond.notify_all()
-        return on_sample
-
-    def _on_alive(self, sample: zenoh.Sample) -> None:
+    def _add(self, rel: str, wall: float, msg: dict) -> None:
         with self.cond:
-            self.alive.append((time.monotonic(), str(sample.key_expr).rsplit("/", 1)[-1],
-                               sample.kind == zenoh.SampleKind.PUT))
+            self.samples[rel].append((wall, msg))
+            self.cond.notify_all()
+
+    def _add_alive(self, wall: float, service: str, alive: bool) -> None:
+        with self.cond:
+            self.alive.append((wall, service, alive))
             self.cond.notify_all()
 
     def wait(self, predicate, timeout: float, what: str):
-        """Wait until ``predicate(tap)`` returns something truthy; return it."""
+        """Wait until ``predicate(self)`` returns something truthy; return it."""
         deadline = time.monotonic() + timeout
         with self.cond:
             while True:
@@ -392,12 +421,43 @@ class Tap:
                     raise TimeoutError(f"no {what} within {timeout} s")
                 self.cond.wait(min(left, 0.2))
 
-    def messages(self, rel: str) -> list[dict]:
+    def messages(self, rel: str, since: float = 0.0) -> list[dict]:
         with self.cond:
-            return [m for _, m in self.samples[rel]]
+            return [m for w, m in self.samples[rel] if w >= since]
 
-    def events(self, kind: str | None = None) -> list[dict]:
-        return [m for m in self.messages("ctl/event") if kind is None or m.get("kind") == kind]
+    def timed(self, rel: str) -> list[tuple[float, dict]]:
+        with self.cond:
+            return list(self.samples[rel])
+
+    def events(self, kind: str | None = None, since: float = 0.0) -> list[dict]:
+        return [m for m in self.messages("ctl/event", since) if kind is None or m.get("kind") == kind]
+
+    def is_alive(self, service: str) -> bool:
+        with self.cond:
+            states = [a for _, s, a in self.alive if s == service]
+        return bool(states) and states[-1]
+
+
+class Tap(Heard):
+    """The test's own ear on the bus (a client session of this process)."""
+
+    def __init__(self, session: zenoh.Session, cell: str, rels: list[str]):
+        super().__init__(rels)
+        self._subs = [session.declare_subscriber(keys.key(cell, rel), self._on(rel)) for rel in rels]
+        self._subs.append(session.liveliness().declare_subscriber(
+            keys.key(cell, "alive/*"), self._on_alive, history=True))
+
+    def _on(self, rel: str):
+        def on_sample(sample: zenoh.Sample) -> None:
+            try:
+                msg = codec.decode(sample.payload.to_bytes())
+            except codec.BadMessage:
+                return
+            self._add(rel, time.monotonic(), msg)
+        return on_sample
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        self._add_alive(time.monotonic(), str(sample.key_expr).rsplit("/", 1)[-1], sample.kind == zenoh.SampleKind.PUT)
 
     def close(self) -> None:
         for sub in self._subs:
@@ -405,3 +465,69 @@ class Tap:
                 sub.undeclare()
             except Exception:
                 pass
+
+
+PROBE = r"""
+import json, sys, time, zenoh
+from decompgrind.shared import codec
+config, cell, rels = sys.argv[1], sys.argv[2], sys.argv[3:]
+out = sys.stdout
+def emit(rel, msg):
+    out.write(json.dumps({"w": time.monotonic(), "k": rel, "m": msg}) + "\n")
+def on(rel):
+    def cb(sample):
+        try:
+            msg = codec.decode(sample.payload.to_bytes())
+        except codec.BadMessage:
+            return
+        emit(rel, {k: v for k, v in msg.items() if isinstance(v, (int, float, str, bool, list)) or v is None})
+    return cb
+zenoh.init_log_from_env_or("error")
+with zenoh.open(zenoh.Config.from_file(config)) as s:
+    subs = [s.declare_subscriber(f"grind/{cell}/{rel}", on(rel)) for rel in rels]
+    subs.append(s.liveliness().declare_subscriber(f"grind/{cell}/alive/*", lambda x: emit(
+        "alive", {"service": str(x.key_expr).rsplit("/", 1)[-1], "alive": x.kind == zenoh.SampleKind.PUT}),
+        history=True))
+    print(json.dumps({"k": "ready"}), flush=True)
+    while True:
+        time.sleep(0.05)
+        out.flush()
+"""
+
+
+class Probe(Heard):
+    """An ear on one host: a Zenoh session in that host's namespace with the
+    host's own Zenoh file (on the arms host a peer, linked straight to the
+    controller and simhw: it still hears them while the router is down),
+    reporting to the test through a pipe."""
+
+    def __init__(self, lab: "Lab", host: str, rels: list[str], config: str = "deploy/zenoh/peer.json5"):
+        super().__init__(rels)
+        self.log = lab.logs / f"probe-{host}.log"
+        with open(self.log, "wb") as err:
+            self.proc = subprocess.Popen([*lab.net.prefix(host), sys.executable, "-c", PROBE, str(REPO / config),
+                                          lab.cell, *rels], cwd=REPO, stdout=subprocess.PIPE, stderr=err,
+                                         text=True, start_new_session=True)
+        self._ready = threading.Event()
+        self._reader = threading.Thread(target=self._read, daemon=True, name=f"probe-{host}")
+        self._reader.start()
+        deadline = time.monotonic() + 60
+        while not self._ready.wait(0.2):
+            if self.proc.poll() is not None or time.monotonic() > deadline:
+                self.close()
+                raise RuntimeError(f"the probe on {host} did not start:\n{self.log.read_text()[-2000:]}")
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            item = json.loads(line)
+            if item["k"] == "ready":
+                self._ready.set()
+            elif item["k"] == "alive":
+                self._add_alive(item["w"], item["m"]["service"], item["m"]["alive"])
+            else:
+                self._add(item["k"], item["w"], item["m"])
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+        self.proc.wait(10)

@@ -10,10 +10,8 @@ wherever its processes are.
 """
 from __future__ import annotations
 
-import subprocess
-
 import netns
-from netns import BIN, REPO, SHORT_EPISODE, Lab, comparable, grind_output
+from netns import SHORT_EPISODE, Lab, comparable, one_host_grind
 
 from decompgrind.services.recorder.files import iter_raw
 from decompgrind.shared import codec
@@ -21,18 +19,10 @@ from decompgrind.shared import codec
 WORKPIECE, METHOD, SEED = "WP-S1", "csp-hyb", 3
 
 
-def one_host_grind(tmp_path) -> subprocess.Popen:
-    cmd = [str(BIN), "grind", "--workpiece", WORKPIECE, "--method", METHOD, "--seed", str(SEED), "--json",
-           "--log-dir", str(tmp_path / "one-host")]
-    for item in SHORT_EPISODE:
-        cmd += ["--set", item]
-    return subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-
-
 def test_three_hosts_grind_exactly_like_one(tmp_path):
     netns.require()
     # the one-host run goes alongside: the machine is shared, and the two must not depend on timing anyway
-    reference = one_host_grind(tmp_path)
+    reference = one_host_grind(WORKPIECE, METHOD, SEED, SHORT_EPISODE, tmp_path / "one-host")
     try:
         with Lab(tmp_path / "lab", overrides=SHORT_EPISODE) as lab:
             # each service runs inside its own host's namespace
@@ -42,12 +32,9 @@ def test_three_hosts_grind_exactly_like_one(tmp_path):
             split = lab.grind(WORKPIECE, METHOD, SEED)
             assert split["returncode"] == 0, split.get("error") or split
             recordings = sorted(lab.recordings.glob(f"*{split['id']}*.mcap"))
-        out, err = reference.communicate(timeout=900)
+        one = reference.result()
     finally:
-        if reference.poll() is None:
-            reference.kill()
-            reference.wait()
-    one = grind_output(out, err, reference.returncode)
+        reference.kill()
     assert one["returncode"] == 0, one.get("error") or one
     assert split["ok"] and split["segments"] and split["updates"] == 1
     assert comparable(split) == comparable(one)
