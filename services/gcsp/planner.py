@@ -123,26 +123,24 @@ def plane_basis_t(n: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return u, torch.linalg.cross(n, u)
 
 
-_BINS = None
-
-
-def bounding_planes(hull: shape.Hull, n_bins: int = 2000) -> np.ndarray:
+def bounding_planes(hull: shape.Hull, cell_deg: float = 6.0) -> np.ndarray:
     """The hull's facets merged by direction: facets whose normals fall in one
-    cell of a 2000-cell sphere (about 4.5 deg) become one plane, the
-    area-weighted mean normal at the hull's support offset. The result
-    contains the hull and is within R (1 - cos 2.3 deg) (0.01 mm at R = 12 mm)
-    of it where the surface curves; a noisy flat face becomes one plane. A
-    cylinder's 1000+ facets shrink to ~150, which is what the signed-distance
-    grid costs (cells x planes)."""
-    global _BINS
-    if _BINS is None or len(_BINS) != n_bins:
-        _BINS = fibonacci_sphere(n_bins)
+    cell of a latitude-longitude grid of the sphere (``cell_deg`` cells)
+    become one plane, the area-weighted mean normal at the hull's support
+    offset. The result contains the hull and is within R (1 - cos(cell/2))
+    of it where the surface curves (0.02 mm at R = 12 mm); a noisy flat face
+    becomes one plane. A cylinder's ~1100 facets shrink to ~200, and the
+    signed-distance grid costs cells x planes."""
     n, v = hull.planes[:, :3], hull.vertices
-    which = np.argmax(n @ _BINS.T, axis=1)
-    sums = np.zeros((n_bins, 3))
+    step = math.radians(cell_deg)
+    lat = np.arcsin(np.clip(n[:, 2], -1, 1))
+    ring = np.round((lat + math.pi / 2) / step)
+    per_ring = np.maximum(1, np.round(2 * math.pi * np.cos(ring * step - math.pi / 2) / step))
+    lon = np.round((np.arctan2(n[:, 1], n[:, 0]) + math.pi) / (2 * math.pi) * per_ring) % per_ring
+    _, which = np.unique(ring * 10000 + lon, return_inverse=True)
+    sums = np.zeros((which.max() + 1, 3))
     np.add.at(sums, which, n * hull.facet_areas[:, None])
-    used = np.unique(which)
-    normals = sums[used] / np.linalg.norm(sums[used], axis=1, keepdims=True)
+    normals = sums / np.linalg.norm(sums, axis=1, keepdims=True)
     return np.column_stack([normals, (v @ normals.T).max(axis=0)])
 
 
