@@ -23,7 +23,7 @@ DEFAULTS = {
     "candidates": 10,              # best single cuts kept (after suppressing near duplicates)
     "first_candidates": 6,         # of which the best are tried first; later cuts: those and the target's faces
     "suppress_deg": 8.0,           # near-duplicate angle for that suppression
-    "refine_starts": 2,            # best sequences refined locally
+    "refine_starts": 1,            # best sequences refined locally
     "refine_population": 32,
     "refine_iterations": 2,
     "refine_sigma": [2.0, 2.0, 0.2],   # initial spread: theta (deg), psi (deg), depth (mm)
