@@ -123,6 +123,7 @@ class BusPorts:
     def __init__(self, node: Node, settings: dict, target: Target):
         self.node, self.s, self.target = node, settings, target
         self._t = 0.0
+        self._just_reset = False
         self._clouds: dict[str, np.ndarray] = {}
         self._cloud_ready = threading.Condition()
         self.status_pub = node.publisher("seq/status")
@@ -155,11 +156,20 @@ class BusPorts:
         if not reply["ok"]:
             raise EpisodeAborted(f"hw/reset refused {workpiece}")
         self._t = float(reply["t"])      # a reset may move the cell clock back
+        self._just_reset = True
         return self._t
 
     def observe(self) -> Observation:
         req = {"views": int(self.s["observe_views"])} if self.s["observe_views"] > 0 else {}
-        reply = self._query("vision/observe", req, self.s["query_timeout_s"])
+        try:
+            reply = self._query("vision/observe", req, self.s["query_timeout_s"])
+        except EpisodeAborted as exc:
+            if not (self._just_reset and "failed: fault" in str(exc)):
+                raise
+            # the same race as in approach(), met by vision's first viewpoint move
+            log.warning("first observation after the reset failed (%s); asking again", exc)
+            reply = self._query("vision/observe", req, self.s["query_timeout_s"])
+        self._just_reset = False
         cloud_id = reply["id"]
         with self._cloud_ready:
             if not self._cloud_ready.wait_for(lambda: cloud_id in self._clouds, timeout=self.s["cloud_wait_s"]):
@@ -182,7 +192,15 @@ class BusPorts:
 
     def approach(self, plane: np.ndarray, lead_mm: float) -> MoveOutcome:
         pose = geometry.surface_to_pose(plane, lead_mm, self.s["clearance_mm"])
-        reply = self._query("ctl/move", {"pose": [float(v) for v in pose]}, self.s["query_timeout_s"])
+        req = {"pose": [float(v) for v in pose]}
+        reply = self._query("ctl/move", req, self.s["query_timeout_s"])
+        if not reply["ok"] and reply["reason"] == "fault" and self._just_reset:
+            # The controller can take a move before it has seen the reset
+            # cell's first state; it then ends that move with "fault" (the cell
+            # was reset during a job). Nothing moved: ask once more.
+            log.warning("first move after the reset ended with fault; asking again")
+            reply = self._query("ctl/move", req, self.s["query_timeout_s"])
+        self._just_reset = False
         self._advance(reply["t"])
         return MoveOutcome(ok=reply["ok"], reason=reply["reason"], t=self._t)
 
