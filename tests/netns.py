@@ -468,12 +468,14 @@ class Tap(Heard):
 
 
 PROBE = r"""
-import json, sys, time, zenoh
+import json, sys, threading, time, zenoh
 from decompgrind.shared import codec
 config, cell, rels = sys.argv[1], sys.argv[2], sys.argv[3:]
-out = sys.stdout
+out, lock = sys.stdout, threading.Lock()
 def emit(rel, msg):
-    out.write(json.dumps({"w": time.monotonic(), "k": rel, "m": msg}) + "\n")
+    line = json.dumps({"w": time.monotonic(), "k": rel, "m": msg}) + "\n"
+    with lock:                      # callbacks come on several Zenoh threads
+        out.write(line)
 def on(rel):
     def cb(sample):
         try:
@@ -488,10 +490,11 @@ with zenoh.open(zenoh.Config.from_file(config)) as s:
     subs.append(s.liveliness().declare_subscriber(f"grind/{cell}/alive/*", lambda x: emit(
         "alive", {"service": str(x.key_expr).rsplit("/", 1)[-1], "alive": x.kind == zenoh.SampleKind.PUT}),
         history=True))
-    print(json.dumps({"k": "ready"}), flush=True)
+    emit("ready", {})
     while True:
         time.sleep(0.05)
-        out.flush()
+        with lock:
+            out.flush()
 """
 
 

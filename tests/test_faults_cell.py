@@ -139,19 +139,25 @@ def check_policy_stop(probe: Probe, fault: Fault) -> float:
     """The controller stopped the policy segment within 100 ms of cell time:
     policy_lost, a hold, then the retract. Returns the time to the stop from
     the last setpoint the policy sent (s of cell time)."""
-    last_setpoint = max(m["t"] for m in probe.messages("lcfa/setpoint") if m["t"] <= fault.t + 1e-9)
-    lost = [e for e in probe.events("policy_lost") if e["t"] >= last_setpoint]
-    assert lost and lost[0]["detail"] == "lcfa liveliness token gone", probe.events()
-    stopped = lost[0]["t"]
+    lost = probe.wait(lambda h: [(w, e) for w, e in h.timed("ctl/event") if e["kind"] == "policy_lost"], 60,
+                      "policy_lost")
+    assert lost[0][1]["detail"] == "lcfa liveliness token gone", lost
+    # the last setpoint the policy got out before the fault (the arms host
+    # may hear a state later than a setpoint computed from it)
+    setpoints = [m["t"] for w, m in probe.timed("lcfa/setpoint") if w <= lost[0][0]]
+    assert setpoints, "the arms host heard no setpoint: was the policy driving?"
+    last_setpoint = max(setpoints)
+    stopped = lost[0][1]["t"]
     assert stopped - last_setpoint <= SAFE_WITHIN_S + 1e-9, (last_setpoint, stopped)
+    ended = probe.wait(lambda h: h.events("segment_ended", since=lost[0][0]), 120, "the segment's end")
+    assert ended[0]["detail"] == "reason=policy_lost"
+    probe.wait(lambda h: any(m["t"] >= ended[0]["t"] for m in h.messages("ctl/state")), 30, "the last ctl/state")
     modes = [(m["t"], m["mode"]) for m in probe.messages("ctl/state") if m["t"] >= stopped]
     assert modes and modes[0][1] == "hold", modes[:3]
     retract = next(t for t, mode in modes if mode == "retract")
     assert retract - stopped <= SAFE_WITHIN_S
     # the policy never drove the follower again
     assert not any(mode == "policy" for _, mode in modes)
-    ended = [e for e in probe.events("segment_ended") if e["t"] >= stopped]
-    assert ended and ended[0]["detail"] == "reason=policy_lost"
     return stopped - last_setpoint
 
 
@@ -268,7 +274,9 @@ def test_kill_router_mid_segment_keeps_the_arms_safe(labs, policy):
     safe_s = check_policy_stop(probe, fault)
     # the operator's command lost its router: it says so at once
     assert result["returncode"] != 0 and "seq/run: no reply" in result.get("error", ""), result
-    check_restarted(lab, probe, "router", fault)
+    back_s = check_restarted(lab, probe, "router", fault)
+    ticks = [m["seq"] for w, m in probe.timed("hw/follower/state") if fault.wall < w < fault.wall + back_s]
+    print(f"\n[fault router] {len(set(ticks))} ticks on the arms host while the router was away ({back_s:.1f} s)")
     for service in ("lcfa", "gcsp", "vision", "sequencer", "recorder"):
         probe.wait(lambda h, s=service: any(a and w > fault.wall for w, n, a in h.alive if n == s), 120,
                    f"{service} reconnected")
@@ -306,6 +314,8 @@ def test_kill_sequencer_mid_segment_the_segment_ends_safely(labs):
     assert result["returncode"] != 0 and "seq/run: no reply" in result.get("error", ""), result
     ended = probe.wait(lambda h: h.events("segment_ended", since=fault.wall), 120, "the segment's end")
     assert ended[0]["detail"] == "reason=duration_elapsed"
+    # every state up to the end heard (ctl/state is data, the event outruns it)
+    probe.wait(lambda h: any(m["t"] >= ended[0]["t"] for m in h.messages("ctl/state")), 30, "the last ctl/state")
     modes = [m["mode"] for m in probe.messages("ctl/state") if m["t"] >= fault.t]
     assert "retract" in modes and modes[-1] == "retract"      # the last commanded tick retracted; idle after
     check_restarted(lab, probe, "sequencer", fault)
