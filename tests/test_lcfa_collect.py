@@ -47,6 +47,19 @@ def test_collect_records_demonstrations_the_dataset_reads(tmp_path):
     assert ds.summary()["train_episodes"] == 1 and ds.summary()["skipped_files"] >= 1
 
 
+def test_collect_refuses_bad_arguments_before_starting_anything(tmp_path):
+    for args, message in ((["--endpoint", "tcp/127.0.0.1:1", "--perturb", "0.3"], "--perturb sets the simulated belt"),
+                          (["--perturb", "2"], "--perturb must be in [0, 1]"),
+                          (["--episodes", "0"], "--episodes must be at least 1")):
+        proc = subprocess.run([str(BIN), "collect", "--workpiece", "WP-T1", "--episodes", "1", *args], cwd=REPO,
+                              capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 2 and message in proc.stderr, (args, proc.stderr)
+    for extra in ([], ["--continuous"]):
+        proc = subprocess.run([str(BIN), "collect", "--workpiece", "WP-NOPE", "--episodes", "1", *extra],
+                              cwd=REPO, capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 2 and "WP-NOPE" in proc.stderr, proc.stderr
+
+
 @pytest.mark.slow
 def test_collected_demonstrations_train_a_policy_far_better_than_trivial(tmp_path):
     """The issue's first proof: collect in simulation, train, compare."""

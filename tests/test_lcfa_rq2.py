@@ -1,6 +1,7 @@
 """RQ2 closed loop (paper, "Force Adaptation Behavior of Learned Policy"):
 the paper-size policy (4 x 512 LSTM), trained on simulated demonstrations
-on WP-T1 and WP-T2 (5 each) and served by the lcfa process over Zenoh,
+on WP-T1 and WP-T2 (5 each, the belt's grit varied: collect --perturb) and
+served by the lcfa process over Zenoh,
 grinds each of WP-S1..S5 down to its target plane in execute-policy mode
 with the mean tangential force within 4 +- 1 N and never above 9 N.
 
@@ -38,10 +39,10 @@ def paper_policy(tmp_path_factory) -> Path:
         return Path(given)
     root = tmp_path_factory.mktemp("rq2")
     run("collect", "--workpiece", "WP-T1", "--workpiece", "WP-T2", "--episodes", "5", "--out", str(root / "demos"),
-        timeout=3600)
+        "--perturb", "0.3", timeout=3600)
     model = root / "lcfa-wp-t.pt"
-    run("train", "--recordings", str(root / "demos"), "--out", str(model), "--epochs", "80", "--phases", "2",
-        "--quiet", "--set", "lcfa.train.patience=15", timeout=4 * 3600)
+    run("train", "--recordings", str(root / "demos"), "--out", str(model), "--epochs", "60", "--phases", "5",
+        "--threads", "1", "--quiet", "--set", "lcfa.train.patience=15", timeout=4 * 3600)
     return model
 
 

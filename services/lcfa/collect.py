@@ -17,6 +17,8 @@ with the raw follower and leader states at the control rate.
 - ``--continuous``: the whole workpiece, its faces in the order a person
   grinds them (``simhw.demonstrator.person_plan``), without GCSP: the
   demonstrations the BCIL baselines learn from (WP-E).
+- ``--perturb REL`` (simulation): the belt's grit wanders by REL at 1 Hz, so
+  the demonstrator keeps correcting the force (see :func:`perturbation`).
 
 Without ``--endpoint`` it starts the process set it needs (router, simhw,
 controller, sequencer, recorder, and vision for ``--continuous``: lockstep
@@ -38,12 +40,13 @@ DEFAULT_OUT = "recordings/demos"
 
 def plan(workpieces: list[str], episodes: int, continuous: bool, seed: int) -> list[dict]:
     """The seq/run requests of a collection, in order."""
+    from decompgrind.shared import workpiece as workpiece_mod
     runs = []
     for wp in workpieces:
+        loaded = workpiece_mod.load(wp)    # a bad name or file fails here, before anything starts
         if continuous:
             from decompgrind.services.simhw.demonstrator import person_plan
-            from decompgrind.shared import workpiece as workpiece_mod
-            faces = person_plan(workpiece_mod.load(wp))
+            faces = person_plan(loaded)
         for i in range(episodes):
             req = {"workpiece": wp, "seed": seed + i}
             if continuous:
@@ -52,6 +55,20 @@ def plan(workpieces: list[str], episodes: int, continuous: bool, seed: int) -> l
                 req.update(method="demonstrate", protocol="single")
             runs.append(req)
     return runs
+
+
+def perturbation(rel: float) -> list[str]:
+    """simhw settings that make the belt's grit wander by ``rel`` at 1 Hz.
+
+    Demonstrations on a steady belt hold F_T almost constant, so they show
+    the person's force level on each workpiece but hardly how they correct
+    it: a policy trained on them learns which force goes with which part,
+    not the feedback from F_T. Slow grit variation makes the demonstrator
+    correct all the time (the idea of DART, Laskey et al. 2017: perturb the
+    demonstrations so the data covers the corrections)."""
+    if rel <= 0:
+        return []
+    return [f"simhw.belt.noise_rel={rel}", "simhw.belt.noise_rel_hz=1.0"]
 
 
 def services_for(continuous: bool) -> list[str]:
@@ -82,6 +99,9 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--continuous", action="store_true",
                         help="whole-workpiece demonstrations, faces in a person's order (BCIL baselines)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the first demonstration (then +1 each)")
+    parser.add_argument("--perturb", type=float, default=0.0, metavar="REL",
+                        help="simulation: vary the belt's grit by this fraction at 1 Hz while demonstrating "
+                             "(DART-style excitation, see docs/lcfa.md); 0: off")
     parser.add_argument("--endpoint", help="join the process set whose router listens here")
     parser.add_argument("--log-dir", help="write each service's log to DIR/NAME.log")
     parser.add_argument("--timeout-s", type=float, default=3600.0, help="per demonstration")
@@ -90,6 +110,10 @@ def main(argv: list[str]) -> int:
     args = parser.parse_args(argv)
     if args.episodes < 1:
         parser.error("--episodes must be at least 1")
+    if args.endpoint and args.perturb:
+        parser.error("--perturb sets the simulated belt of the process set collect starts, not a running one")
+    if not 0.0 <= args.perturb <= 1.0:
+        parser.error("--perturb must be in [0, 1]")
     if args.endpoint and args.out:
         parser.error("--out applies to the process set collect starts; a running one records where its "
                      "recorder is configured to")
@@ -104,9 +128,11 @@ def main(argv: list[str]) -> int:
     if not args.endpoint:
         out_dir.mkdir(parents=True, exist_ok=True)
         overrides += [f'recorder.dir="{out_dir}"', 'recorder.split_by_episode=true']
+        overrides += perturbation(args.perturb)
     say = lambda text: print(text, file=sys.stderr, flush=True)  # noqa: E731
     kind = "continuous" if args.continuous else "single-plane"
-    say(f"[collect] {len(runs)} {kind} demonstrations on {', '.join(args.workpiece)} ({clock} clock)"
+    say(f"[collect] {len(runs)} {kind} demonstrations on {', '.join(args.workpiece)} ({clock} clock"
+        + (f", belt grit varied by {args.perturb:.0%}" if args.perturb else "") + ")"
         + ("" if args.endpoint else f" -> {out_dir}"))
     started, started_wall = time.monotonic(), time.time() - 1.0
     done: list[dict] = []
