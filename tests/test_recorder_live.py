@@ -334,7 +334,9 @@ def test_records_a_simulated_segment(router, start_service, zsession, tmp_path):
     states = [m.data for m, _d in decoded[f"{CELL}/hw/follower/state"]]
     assert len(states) > 500 and all(s in set(tapped) for s in states)
     seqs = [d["seq"] for _m, d in decoded["/hw/follower/state"]]
-    assert seqs == sorted(seqs) and seqs[-1] - seqs[0] + 1 == len(seqs)      # no gap in the lockstep ticks
+    # no gap in the lockstep ticks (simhw re-sends a tick it waits on: repeats are real traffic)
+    ticks = sorted(set(seqs))
+    assert seqs == sorted(seqs) and ticks[-1] - ticks[0] + 1 == len(ticks)
     events = [d["kind"] for _m, d in decoded["/ctl/event"]]
     assert "segment_started" in events and "segment_ended" in events
     assert {"/ctl/state", "/hw/leader/state/tf", "/hw/follower/command", "/scene/workpiece"} <= set(decoded)
