@@ -17,7 +17,7 @@ import torch
 from decompgrind.bench.gcsp import observe
 from decompgrind.services.gcsp import planner
 from decompgrind.services.gcsp.settings import DEFAULTS
-from decompgrind.shared import shape, workpiece
+from decompgrind.shared import geometry, shape, workpiece
 from decompgrind.shared.geometry import normal, plane_from_nd
 
 CFG = dict(DEFAULTS)
@@ -174,6 +174,20 @@ def test_plan_without_target_planes_still_finds_a_target_face(e1):
     for plane in p.planes:
         _, ang, off = nearest_face(wp, plane)
         assert ang < 3.0 and abs(off) < 0.5
+
+
+def test_planned_planes_map_to_approach_poses_and_back(e1):
+    """Gamma_sur^-1 (shared/geometry.py) of each planned plane, at the
+    reply's leading face, puts that plane parallel to the belt; Gamma_sur of
+    that pose gives the plane back, at the approach clearance."""
+    wp, cloud, target = e1
+    p = planner.plan_update(cloud, target, CFG, target_planes=wp.target_planes)
+    for plane, lead in zip(p.planes, p.lead):
+        pose = geometry.surface_to_pose(plane, lead_mm=lead, clearance_mm=2.0)
+        back = geometry.pose_to_surface(pose)
+        assert np.allclose(normal(back[0], back[1]), normal(plane[0], plane[1]), atol=1e-9)
+        assert back[2] == pytest.approx(max(lead, plane[2]) + 2.0)
+        assert lead >= plane[2]     # the plane is inside the part: there is something to grind
 
 
 def test_bad_input_is_refused_with_a_reason(e1):

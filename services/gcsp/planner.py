@@ -524,6 +524,7 @@ class Plan:
 def _nms(normals: torch.Tensor, order: torch.Tensor, k: int, min_deg: float) -> list[int]:
     """Best-first indices, skipping any within ``min_deg`` of a chosen one."""
     cos = math.cos(math.radians(min_deg))
+    normals = normals.cpu()   # a few hundred scalar reads: not worth a GPU round trip each
     chosen: list[int] = []
     for i in order.tolist():
         if all(float(normals[i] @ normals[c]) < cos for c in chosen):
