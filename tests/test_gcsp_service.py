@@ -3,7 +3,6 @@ gcsp/planned, bad requests answered with clear errors while it keeps serving."""
 from __future__ import annotations
 
 import threading
-import time
 
 import numpy as np
 import pytest

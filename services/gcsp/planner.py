@@ -8,8 +8,9 @@ the cut c_h leaves (O_{h+1}), otherwise it would not depend on c_h and H = 1
 would plan nothing.
 
 Pure logic, no I/O. ``Problem`` precomputes, once per plan, everything that
-depends only on the observed cloud and the fixed target; ``Problem.evaluate``
-then scores a batch of B cut sequences at once with torch (CPU or CUDA):
+depends on the observed cloud (and, through ``TargetModel``, once per target
+what depends on the target alone); ``Problem.evaluate`` then scores a batch
+of B cut sequences at once with torch (CPU or CUDA):
 
 - the solid is the convex hull of the cloud (exact for convex parts cut by
   planes); its signed distance is sampled on a grid and read by trilinear
@@ -18,21 +19,25 @@ then scores a batch of B cut sequences at once with torch (CPU or CUDA):
 - a cut face is a grid over the bounding rectangle of the plane's section of
   the hull, kept where inside O_h; each face sample weighs as much observed
   area as a cloud point, so the Chamfer means match ``shared.shape.cut``;
+- distances are to the sampled surfaces (normal offset to the nearest
+  sample's tangent plane, plus the overshoot beyond its patch), not to the
+  samples: docs/gcsp.md says why;
 - distances to the target come from a grid of each cell's nearest target
-  points (the target is fixed for the whole plan);
-- distances from the target to O_h: the nearest kept cloud point from a
-  sorted k-NN list, or a cut face when the target point's projection onto it
-  is inside O_h;
+  samples; from the target to O_h: the nearest kept cloud sample from a
+  sorted k-NN list, or a cut face when the target point's projection onto
+  it is inside O_h;
 - V from interior samples with a linear partial-cell weight (smooth in x),
   h from the leading face along n.
 
 ``plan`` searches: candidate normals from the target's faces and a
 Fibonacci hemisphere, each placed touching the target (x = max n.t); best
-single cuts (near duplicates suppressed); all ordered sequences of them
-(beam search for H > 2); local CEM refinement of the best sequences.
-``reference_plan`` is the much longer search the benchmark compares with.
-The constraint "never cut into the target" is exact: x >= max_t n.t - tol,
-the support function of the target's hull.
+single cuts (near duplicates suppressed); a beam over sequences (first cuts
+from the best singles, later ones from those and the target's faces); CEM
+refinement of the best sequence, taken only when clearly better.
+``reference_plan`` is the much longer search the benchmark compares with,
+``cem_plan`` the plain-CEM baseline. The constraint "never cut into the
+target" is exact: x >= max_t n.t - tol, the support function of the
+target's hull.
 """
 from __future__ import annotations
 
@@ -46,7 +51,7 @@ import torch
 import torch.nn.functional as F
 
 from decompgrind.shared import shape
-from decompgrind.shared.geometry import angles, normal
+from decompgrind.shared.geometry import normal
 
 
 class PlanError(ValueError):
