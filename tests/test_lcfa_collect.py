@@ -33,11 +33,12 @@ def test_collect_records_demonstrations_the_dataset_reads(tmp_path):
     rec = read_recording(path)
     (ep,) = rec.episodes
     assert ep.workpiece == "WP-T2" and ep.episode_id == episode["id"]
-    # the raw streams at the control rate, one state per tick on both arms
-    assert len(ep.follower_seq) == len(ep.leader_seq) > 1000
+    # the raw streams at the control rate, one state per tick on both arms (the episode
+    # markers may fall between the two arms' states of one tick)
+    assert len(ep.follower_seq) > 1000 and abs(len(ep.follower_seq) - len(ep.leader_seq)) <= 1
     assert (np.diff(ep.follower_seq) == 1).all()
     (seq,) = episode_sequences(ep, 50, 0)
-    assert len(seq.inputs) == len(ep.follower_seq) // 50
+    assert len(seq.inputs) == int((ep.follower_seq % 50 == 0).sum())
     # contact: the follower feels the belt (f0 = -F_N), the demonstrator keeps F_T near 4 N
     contact = -seq.inputs[:, 4] > 1.0
     assert contact.sum() > 40

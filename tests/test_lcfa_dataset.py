@@ -6,7 +6,8 @@ seq/episode markers), from a demonstrator-like signal: a person who feels
 the tangential force with a 0.15 s delay and integrates the error to 4 N
 into the normal force on the leader, a follower that follows the leader's
 force with a lag, and a belt whose friction differs per workpiece.
-Other LCFA tests import ``write_demonstrations`` from here.
+Other LCFA tests import ``write_demonstrations`` and the ``one_thread``
+fixture from here.
 """
 from __future__ import annotations
 
@@ -16,12 +17,22 @@ import numpy as np
 import pytest
 from mcap.writer import Writer
 
+from decompgrind.services.lcfa.cpu import threads_limited
 from decompgrind.services.lcfa.dataset import DatasetError, build_dataset, episode_sequences, read_recording
 from decompgrind.services.lcfa.stream import Decimator, decimate
 from decompgrind.shared import codec
 
 CELL = "cell0"
 RATE = 1000
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """The LCFA tests compute on one thread, as the service does (on a small
+    shared machine the BLAS and torch pools only fight each other), and give
+    the rest of the session its thread pools back."""
+    with threads_limited(1):
+        yield
 
 
 def demonstration(seed: int, friction: float, duration_s: float = 6.0, height_mm: float = 20.0) -> dict:

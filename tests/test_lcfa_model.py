@@ -8,6 +8,7 @@ import torch
 from decompgrind.services.lcfa import model
 from decompgrind.services.lcfa.model import Architecture, CheckpointError, LCFANet, Normalization
 from decompgrind.services.lcfa.step import FusedStep, TorchStep, make_step
+from test_lcfa_dataset import one_thread  # noqa: F401 (fixture)
 
 
 def random_norm(seed: int = 0, skip=(1.0, 0.0, 1.0, 0.0, -1.0, -1.0)) -> Normalization:

@@ -20,6 +20,7 @@ from decompgrind.services.lcfa.stream import arm_z
 from decompgrind.shared import codec
 
 from conftest import zquery
+from test_lcfa_dataset import one_thread  # noqa: F401 (fixture)
 
 STATE = "grind/cell0/hw/follower/state"
 SETPOINT = "grind/cell0/lcfa/setpoint"

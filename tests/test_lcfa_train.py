@@ -13,7 +13,7 @@ from decompgrind.services.lcfa import model, train
 from decompgrind.services.lcfa.dataset import build_dataset, read_recording
 from decompgrind.services.lcfa.policy import Policy
 
-from test_lcfa_dataset import write_demonstrations
+from test_lcfa_dataset import one_thread, write_demonstrations  # noqa: F401 (fixture)
 
 
 @pytest.fixture(scope="module")

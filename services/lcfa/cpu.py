@@ -8,6 +8,7 @@ torch's pool and every BLAS library loaded in the process (found in
 """
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import logging
 import os
@@ -30,11 +31,10 @@ def _loaded_blas_libraries() -> list[str]:
     return sorted(p for p in paths if "blas" in os.path.basename(p).lower() or "mkl_rt" in p)
 
 
-def limit_threads(n: int) -> dict:
-    """Cap torch's and every loaded BLAS's thread pool at ``n``; returns what was set."""
+def _blas_setters() -> list[tuple[str, object, object]]:
+    """(library:symbol, setter, getter or None) for every loaded BLAS."""
     import numpy  # noqa: F401  (load numpy's BLAS so that it is found and capped)
-    torch.set_num_threads(n)
-    done = []
+    found = []
     for path in _loaded_blas_libraries():
         try:
             lib = ctypes.CDLL(path)
@@ -43,10 +43,34 @@ def limit_threads(n: int) -> dict:
         for name in _BLAS_SETTERS:
             setter = getattr(lib, name, None)
             if setter is not None:
-                setter(ctypes.c_int(n))
-                done.append(f"{os.path.basename(path)}:{name}")
+                getter = getattr(lib, name.replace("set_", "get_").replace("Set_", "Get_"), None)
+                found.append((f"{os.path.basename(path)}:{name}", setter, getter))
                 break
+    return found
+
+
+def limit_threads(n: int) -> dict:
+    """Cap torch's and every loaded BLAS's thread pool at ``n``; returns what was set."""
+    torch.set_num_threads(n)
+    done = []
+    for name, setter, _getter in _blas_setters():
+        setter(ctypes.c_int(n))
+        done.append(name)
     return {"torch_threads": torch.get_num_threads(), "blas": done}
+
+
+@contextlib.contextmanager
+def threads_limited(n: int):
+    """``limit_threads`` for a while (tests, benchmarks inside a bigger process)."""
+    before_torch = torch.get_num_threads()
+    before_blas = [(setter, getter()) for _name, setter, getter in _blas_setters() if getter is not None]
+    limit_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before_torch)
+        for setter, count in before_blas:
+            setter(ctypes.c_int(count))
 
 
 def pin(cpus: list[int]) -> list[int]:
