@@ -102,3 +102,12 @@ def test_calibration_step_scales_k_r_with_the_time_ratio():
     assert kr(new_k, new_gain, 0.30) == pytest.approx(kr(k_r, gain, 0.30) / 1.1)
     assert kr(new_k, new_gain, 0.60) == pytest.approx(kr(k_r, gain, 0.60) / 0.8)
     assert ratios["ratio_speed_1"] == pytest.approx(1 / 1.1)
+
+
+def test_the_calibration_file_sets_simhw_settings():
+    from decompgrind.services.sequencer.runner import calibration_overrides
+    from decompgrind.shared import settings
+    overrides = calibration_overrides()
+    assert overrides and all(o.startswith("simhw.") for o in overrides)
+    material = settings.load("simhw", overrides=overrides)["simhw"]["material"]
+    assert material["k_r"] != settings.load("simhw")["simhw"]["material"]["k_r"]

@@ -75,7 +75,7 @@ class Assets:
     def __init__(self, root: Path, *, clock: str = "lockstep", demos_per_workpiece: int = 5,
                  continuous_demos: int = 2, train_args: list[str] | None = None,
                  overrides: list[str] | None = None, log: Callable[[str], None] = print,
-                 log_dir: Path | None = None):
+                 log_dir: Path | None = None, tag: str = ""):
         self.root = Path(root)
         self.clock = clock
         self.demos_per_workpiece = demos_per_workpiece
@@ -84,10 +84,11 @@ class Assets:
         self.overrides = list(overrides or [])
         self.log = log
         self.log_dir = log_dir
+        self.tag = tag              # models trained with other arguments get their own files
 
     # -- paths
     def model_path(self, training_set: str) -> Path:
-        return self.root / f"lcfa-{training_set}.pt"
+        return self.root / f"lcfa-{training_set}{self.tag}.pt"
 
     def demo_dir(self, name: str) -> Path:
         return self.root / "demos" / name

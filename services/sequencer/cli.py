@@ -26,6 +26,12 @@ from .report import episode_lines, json_ready
 from .runner import Cell, RunFailed, lcfa_model_override
 
 
+# The demo trains the paper's 4 x 512 LSTM on the paper's demonstrations, with
+# fewer epochs than the experiment so that the whole demo fits in minutes on
+# two cores (docs/results.md has the measurement).
+DEMO_TRAINING = ["--epochs", "20", "--phases", "2", "--patience", "8"]
+
+
 def _common(parser: argparse.ArgumentParser) -> None:
     from decompgrind.services.cli import add_settings_args
     add_settings_args(parser)
@@ -110,9 +116,15 @@ def demo_main(argv: list[str]) -> int:
     clock = args.clock or "lockstep"
     say = lambda text: print(text, file=sys.stderr, flush=True)  # noqa: E731
     started = time.monotonic()
-    assets = Assets(Path(args.models), clock=clock, log=say)
+    full = Assets(Path(args.models), clock=clock, log=say)
+    quick = Assets(Path(args.models), clock=clock, log=say, tag="-demo", train_args=DEMO_TRAINING)
     try:
-        model = assets.model("wp-t", retrain=args.retrain)
+        if full.model_path("wp-t").exists() and not args.retrain:
+            model = full.model_path("wp-t")         # the experiment's policy, when it has been trained
+        else:
+            say(f"[demo] no cached policy: collecting demonstrations on WP-T1 and WP-T2 and training LCFA "
+                f"({' '.join(DEMO_TRAINING)})")
+            model = quick.model("wp-t", retrain=args.retrain)
     except AssetError as exc:
         print(f"decompgrind demo: {exc}", file=sys.stderr)
         return 2

@@ -39,6 +39,9 @@ from .assets import WP_E, AssetError, Assets
 from .report import json_ready
 from .runner import Cell, RunFailed, lcfa_model_override
 
+# The paper's 4 x 512 LSTM; on CPU, two of the 50 decimation phases per
+# demonstration and early stopping keep one training under a quarter hour.
+EXPERIMENT_TRAINING = ["--epochs", "80", "--phases", "2", "--patience", "15"]
 WP_S = ("WP-S1", "WP-S2", "WP-S3", "WP-S4", "WP-S5")
 RQ3_FRACTION = 0.2
 TARGET_FT_N = 4.0
@@ -336,7 +339,7 @@ def main(argv: list[str]) -> int:
     add_settings_args(parser)
     args = parser.parse_args(argv)
     say = lambda text: print(text, file=sys.stderr, flush=True)  # noqa: E731
-    train_args = []
+    train_args = list(EXPERIMENT_TRAINING)
     for flag in ("hidden", "layers", "epochs"):
         if getattr(args, flag) is not None:
             train_args += [f"--{flag}", str(getattr(args, flag))]

@@ -8,6 +8,7 @@ force figure of RQ2) from that same session.
 """
 from __future__ import annotations
 
+import tomllib
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Iterator
@@ -19,6 +20,23 @@ from decompgrind.shared import codec, keys, messages, runtime
 
 # Every service of a simulated cell; the recorder only when recording.
 CELL_SERVICES = ["simhw", "controller", "lcfa", "gcsp", "vision", "sequencer"]
+CALIBRATION_FILE = Path(__file__).with_name("calibration.toml")
+
+
+def calibration_overrides(path: Path = CALIBRATION_FILE) -> list[str]:
+    """The fitted simulator constants as --set overrides (docs/calibration.md)."""
+    with open(path, "rb") as fh:
+        data = tomllib.load(fh)
+    out = []
+
+    def walk(prefix: str, table: dict) -> None:
+        for key, value in table.items():
+            if isinstance(value, dict):
+                walk(f"{prefix}{key}.", value)
+            else:
+                out.append(f"{prefix}{key}={value!r}")
+    walk("", data)
+    return out
 
 
 class RunFailed(RuntimeError):
@@ -55,9 +73,11 @@ class ForceTrace:
 class Cell:
     def __init__(self, *, clock: str = "lockstep", cell: str = "cell0", overrides: list[str] | None = None,
                  config_file: str | None = None, record: bool = False, log_dir: str | Path | None = None,
-                 endpoint: str | None = None, start_timeout_s: float = 180.0, services: list[str] | None = None):
+                 endpoint: str | None = None, start_timeout_s: float = 180.0, services: list[str] | None = None,
+                 calibrated: bool = True):
         self.cell, self.clock = cell, clock
-        self.overrides = list(overrides or [])
+        # the calibrated simulator first, so that the caller's overrides win
+        self.overrides = (calibration_overrides() if calibrated else []) + list(overrides or [])
         self.config_file = config_file
         self.record = record
         self.log_dir = log_dir
