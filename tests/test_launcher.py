@@ -76,11 +76,11 @@ def test_up_sim_runs_every_service_at_1khz_and_stops_cleanly(up_set):
 def test_up_restarts_a_crashed_service(up_set):
     endpoint, proc, tmp = up_set
     with zenoh.open(client_config(endpoint)) as s:
-        wait_alive(s, "cell0", "gcsp", timeout=30)
+        wait_alive(s, "cell0", "gcsp", timeout=60)   # torch import: slow on a crowded 2-core machine
         status = codec.decode(next(r for r in s.get("grind/cell0/gcsp/status", timeout=5) if r.ok).ok.payload.to_bytes())
         os.kill(status["pid"], signal.SIGKILL)
         time.sleep(0.5)
-        wait_alive(s, "cell0", "gcsp", timeout=30)
+        wait_alive(s, "cell0", "gcsp", timeout=60)
         status2 = codec.decode(next(r for r in s.get("grind/cell0/gcsp/status", timeout=5) if r.ok).ok.payload.to_bytes())
     assert status2["pid"] != status["pid"]
 
