@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -14,20 +13,10 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from decompgrind.services.launcher.procset import client_config, free_port  # noqa: F401 (re-exported for tests)
+
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).with_name("decompgrind")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def client_config(endpoint: str) -> zenoh.Config:
-    conf = zenoh.Config.from_file(str(REPO / "deploy/zenoh/client.json5"))
-    conf.insert_json5("connect/endpoints", f'["{endpoint}"]')
-    return conf
 
 
 def wait_alive(session: zenoh.Session, cell: str, service: str, timeout: float = 30.0,
