@@ -106,7 +106,7 @@ class EpisodeConfig:
     observe_every: int = 2
     termination_fraction: float = 0.05
     target_error: float | None = None    # RQ3: stop when the error is at or below this
-    max_updates: int = 15
+    max_updates: int = 10
     max_time_s: float = 3000.0
     segment_timeout_s: float = 120.0
     ft_limit_n: float | None = None

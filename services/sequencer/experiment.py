@@ -41,7 +41,7 @@ from .runner import Cell, RunFailed, lcfa_model_override
 
 # The paper's 4 x 512 LSTM; on CPU, two of the 50 decimation phases per
 # demonstration and early stopping keep one training under a quarter hour.
-EXPERIMENT_TRAINING = ["--epochs", "80", "--phases", "2", "--patience", "15"]
+EXPERIMENT_TRAINING = ["--epochs", "40", "--phases", "2", "--patience", "10"]
 WP_S = ("WP-S1", "WP-S2", "WP-S3", "WP-S4", "WP-S5")
 RQ3_FRACTION = 0.2
 TARGET_FT_N = 4.0

@@ -7,7 +7,7 @@ DEFAULTS = {
     "horizon": 2,                  # H planes per plan
     "observe_every": 2,            # planning steps between observations (paper: 2)
     "termination_fraction": 0.05,  # stop when the error changes less than this share of the initial one
-    "max_updates": 15,             # guard: observations after the first
+    "max_updates": 10,             # guard: observations after the first
     "max_time_s": 3000.0,          # guard: execution time
     "segment_timeout_s": 120.0,    # a segment that has not ended after this long is stopped
     "hybrid_duration_s": 10.0,     # CSP-Hyb / Rand-Hyb: grinding time per plane
