@@ -19,13 +19,13 @@ VERBS: dict[str, tuple[str, str, str]] = {
     "train": ("decompgrind.services.lcfa.train", "main", "train the LCFA policy from MCAP recordings"),
     "grind": ("decompgrind.services.sequencer.cli", "grind_main", "one episode on the process set"),
     "experiment": ("decompgrind.services.sequencer.experiment", "main", "the paper's experiments: tables and plots under results/"),
-    "bench": ("decompgrind.services.cli", "bench_main", "benchmarks: bus, controller, sim, lcfa, gcsp, vision, recorder, all"),
+    "bench": ("decompgrind.services.cli", "bench_main", "benchmarks: bus, controller, sim, lcfa, gcsp, vision, recorder, isolation, all"),
     "info": ("decompgrind.services.recorder.tools", "info_main", "channels, counts, duration, drops and metadata of a recording"),
     "recover": ("decompgrind.services.recorder.tools", "recover_main", "repair a recording cut short by a crash"),
     "replay": ("decompgrind.services.recorder.tools", "replay_main", "republish a recording to Zenoh"),
 }
 
-BENCHES = ("bus", "controller", "sim", "lcfa", "gcsp", "vision", "recorder")
+BENCHES = ("bus", "controller", "sim", "lcfa", "gcsp", "vision", "recorder", "isolation")
 
 
 def add_settings_args(parser: argparse.ArgumentParser) -> None:

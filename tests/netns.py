@@ -190,21 +190,28 @@ def plain_env(host: str, arms_address: str | None) -> dict[str, str]:
     return env
 
 
-class HostServices(ProcessSet):
-    """The launcher's ProcessSet for one host's services, run inside its
-    namespace with its deploy files; ``endpoint`` is where the test (and the
-    launcher's readiness check) reaches the bus."""
+class JoinedSet(ProcessSet):
+    """The launcher's ProcessSet without a router of its own: its services
+    join the router at ``endpoint`` (started by another set, or on another
+    host), supervised and restarted as in any set."""
+
+    def __init__(self, services: list[str], **kw):
+        super().__init__([s for s in services if s != "router"], **kw)
+        self.services = [s for s in graph.load().order if s in services]
+
+
+class HostServices(JoinedSet):
+    """The services of one host, run inside its namespace with its deploy
+    files; ``bus`` is where the test (and the launcher's readiness check)
+    reaches the bus."""
 
     def __init__(self, host: str, prefix: list[str], bus: str, router_listen: list[str] | None,
                  env: dict[str, str], **kw):
         self.host, self.prefix = host, prefix
-        names = services_of(host)
-        super().__init__([s for s in names if s != "router"], endpoint=bus, env=env,
-                         config_file=str(HOSTS / host / "settings.toml"), **kw)
+        # the host runs the router only when its services file says so
+        super().__init__(services_of(host), endpoint=bus, env=env, config_file=str(HOSTS / host / "settings.toml"), **kw)
         # the host's own settings only, as systemd passes them
         self.env = {**{k: v for k, v in os.environ.items() if not k.startswith("DECOMPGRIND_")}, **env}
-        # the host runs the router only when its services file says so
-        self.services = [s for s in graph.load().order if s in names]
         self.router_listen = router_listen or []
 
     def _cmd(self, name: str) -> list[str]:
@@ -304,8 +311,7 @@ class Lab:
 
     def grind_cmd(self, workpiece: str, method: str, seed: int = 0, *extra: str) -> list[str]:
         """`decompgrind grind` as an operator runs it on the ops host."""
-        return [*self.net.prefix("ops"), str(BIN), "grind", "--workpiece", workpiece, "--method", method,
-                "--seed", str(seed), "--cell", self.cell, "--endpoint", self.endpoint("ops"), "--json", *extra]
+        return [*self.net.prefix("ops"), *grind_command(workpiece, method, seed, self.cell, self.endpoint("ops"), *extra)]
 
     def grind(self, workpiece: str, method: str, seed: int = 0, *extra: str, timeout: float = 900) -> dict:
         return self.start_grind(workpiece, method, seed, *extra).result(timeout)
@@ -333,6 +339,12 @@ class Lab:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def grind_command(workpiece: str, method: str, seed: int, cell: str, endpoint: str, *extra: str) -> list[str]:
+    """`decompgrind grind` on the running cell whose router is at ``endpoint``."""
+    return [str(BIN), "grind", "--workpiece", workpiece, "--method", method, "--seed", str(seed), "--cell", cell,
+            "--endpoint", endpoint, "--json", *extra]
 
 
 class Grind:

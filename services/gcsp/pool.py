@@ -20,6 +20,7 @@ alive while any replica is (docs/reliability.md, "Planner pool").
 from __future__ import annotations
 
 import os
+import queue
 import socket
 import threading
 from typing import Callable
@@ -40,16 +41,22 @@ def cell_of(key: str) -> str:
 
 class IdleQueryable:
     """A complete queryable on ``key`` that is declared only while none of its
-    queries is being handled. ``callback(query)`` runs on Zenoh's thread."""
+    queries is waiting or being handled. ``callback(query)`` runs on a worker
+    thread, one query at a time, so that Zenoh's own thread stays free (the
+    replica still answers its status while it plans)."""
 
     def __init__(self, session: zenoh.Session, key: str, callback: Callable[[zenoh.Query], None]):
         self.session, self.key, self.callback = session, key, callback
         self._lock = threading.Lock()
+        self._queue: queue.SimpleQueue[zenoh.Query | None] = queue.SimpleQueue()
         self._active = 0
         self._closed = False
         self._queryable = None
         self.taken = 0
-        self._offer()
+        self._worker = threading.Thread(target=self._work, daemon=True, name="pool-worker")
+        self._worker.start()
+        with self._lock:
+            self._offer()
 
     def _offer(self) -> None:
         if self._queryable is None and not self._closed:
@@ -65,13 +72,18 @@ class IdleQueryable:
             self._active += 1
             self.taken += 1
             self._withdraw()
-        try:
-            self.callback(query)
-        finally:
-            with self._lock:
-                self._active -= 1
-                if self._active == 0:
-                    self._offer()
+        self._queue.put(query)
+
+    def _work(self) -> None:
+        while (query := self._queue.get()) is not None:
+            try:
+                self.callback(query)
+            finally:
+                query.drop()                # the final reply: the caller stops waiting
+                with self._lock:
+                    self._active -= 1
+                    if self._active == 0:
+                        self._offer()
 
     @property
     def busy(self) -> bool:
@@ -81,6 +93,7 @@ class IdleQueryable:
         with self._lock:
             self._closed = True
             self._withdraw()
+        self._queue.put(None)
 
 
 class Replica:
