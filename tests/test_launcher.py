@@ -30,6 +30,19 @@ def _pids_with(marker: str) -> list[int]:
     return pids
 
 
+def open_when_up(endpoint: str, timeout: float = 60.0) -> zenoh.Session:
+    """A client session on the launcher's router, retried while the router is
+    still starting (seconds on a crowded machine)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            return zenoh.open(client_config(endpoint))
+        except zenoh.ZError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.5)
+
+
 @pytest.fixture
 def up_set(tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -48,7 +61,7 @@ def up_set(tmp_path):
 
 def test_up_sim_runs_every_service_at_1khz_and_stops_cleanly(up_set):
     endpoint, proc, tmp = up_set
-    with zenoh.open(client_config(endpoint)) as s:
+    with open_when_up(endpoint) as s:
         for name in graph.load().order:
             wait_alive(s, "cell0", name, timeout=30)
         seqs = []
@@ -75,7 +88,7 @@ def test_up_sim_runs_every_service_at_1khz_and_stops_cleanly(up_set):
 
 def test_up_restarts_a_crashed_service(up_set):
     endpoint, proc, tmp = up_set
-    with zenoh.open(client_config(endpoint)) as s:
+    with open_when_up(endpoint) as s:
         wait_alive(s, "cell0", "gcsp", timeout=60)   # torch import: slow on a crowded 2-core machine
         status = codec.decode(next(r for r in s.get("grind/cell0/gcsp/status", timeout=5) if r.ok).ok.payload.to_bytes())
         os.kill(status["pid"], signal.SIGKILL)
@@ -97,7 +110,7 @@ def test_up_fails_naming_the_service_that_never_comes_up(tmp_path):
 
 def test_zenoh_cli_prints_readable_msgpack(up_set):
     endpoint, proc, tmp = up_set
-    with zenoh.open(client_config(endpoint)) as s:
+    with open_when_up(endpoint) as s:
         wait_alive(s, "cell0", "simhw", timeout=30)
     zenoh_cli = Path(sys.executable).with_name("zenoh")
     cli = subprocess.Popen([str(zenoh_cli), "--mode", "client", "--connect", endpoint, "--cfg", "scouting/multicast/enabled:false",
