@@ -138,7 +138,8 @@ def demo_main(argv: list[str]) -> int:
         print(f"decompgrind demo: {exc}", file=sys.stderr)
         return 1
     result["wall_s"] = time.monotonic() - started
-    recordings = sorted((REPO_ROOT / "recordings").glob("*.mcap"), key=lambda p: p.stat().st_mtime)
+    # the recorder names each episode's file after the episode
+    recordings = sorted((REPO_ROOT / "recordings").glob(f"*{result['id']}*.mcap"), key=lambda p: p.stat().st_mtime)
     result["recording"] = str(recordings[-1]) if recordings else None
     if args.json:
         print(json.dumps(json_ready(result)))
