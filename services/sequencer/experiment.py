@@ -368,8 +368,9 @@ def main(argv: list[str]) -> int:
     summary_file = exp.out / "summary.json"
     old = json.loads(summary_file.read_text()) if summary_file.exists() else {}
     old.update(json_ready(summary))
+    from decompgrind.services.lcfa.model import git_commit
     old["_meta"] = {"reps": args.reps, "clock": clock, "overrides": overrides, "train_args": train_args,
-                    "wall_s": time.monotonic() - started}
+                    "git_commit": git_commit(), "code": str(REPO_ROOT), "wall_s": time.monotonic() - started}
     summary_file.write_text(json.dumps(old, indent=1))
     say(f"done in {(time.monotonic() - started) / 60:.1f} min; tables and figures in {exp.out}")
     return 0
