@@ -20,10 +20,11 @@ Every host runs its services exactly from its deploy/hosts/<host> files
 (host.env, settings.toml, services) in the closed-bench variant those
 files document: no certificates, deploy/zenoh/{peer,client,router}.json5,
 clients connecting to tcp/<arms address>:7447, the router listening on
-tcp/0.0.0.0:7447 of the arms namespace. On top come the test's settings
-and two deviations for this machine (``HOST_OVERRIDES``): the GPU host
-computes on the CPU, and the controller does not take SCHED_FIFO on a
-shared 2-core VM. Each host's services are a ``ProcessSet`` (the launcher,
+tcp/0.0.0.0:7447 of the arms namespace. On top come the test's settings,
+the simulator's calibration (services/sequencer/calibration.toml, which
+every sequencer verb applies to its own cell too), and two deviations for
+this machine (``HOST_OVERRIDES``): the GPU host computes on the CPU, and
+the controller does not take SCHED_FIFO on a shared 2-core VM. Each host's services are a ``ProcessSet`` (the launcher,
 services/launcher/procset.py) whose commands run under ``ip netns exec``:
 the launcher supervises and restarts them as it does on one machine.
 
@@ -48,6 +49,7 @@ from pathlib import Path
 import zenoh
 
 from decompgrind.services.launcher.procset import ProcessSet, client_config
+from decompgrind.services.sequencer.runner import calibration_overrides
 from decompgrind.shared import codec, graph, keys
 
 from test_deploy_hosts import HOSTS, read_env, services_of
@@ -234,7 +236,8 @@ class Lab:
         self.tmp = Path(tmp)
         self.logs = self.tmp / "logs"
         self.recordings = self.tmp / "recordings"
-        self.overrides = [f'recorder.dir="{self.recordings}"', *(overrides or [])]
+        # the calibrated simulator, as every sequencer verb runs its own cell
+        self.overrides = [f'recorder.dir="{self.recordings}"', *calibration_overrides(), *(overrides or [])]
         self.cell, self.clock, self.restart = cell, clock, restart
         self.net = Namespaces()
         # a short path: Unix socket names are limited to 108 bytes
@@ -398,6 +401,16 @@ def grind_output(stdout: str, stderr: str, returncode: int) -> dict:
 def comparable(result: dict) -> dict:
     """An episode result without what depends on the machine (wall time, exit code)."""
     return {k: v for k, v in result.items() if k not in ("wall_s", "returncode")}
+
+
+def differences(a, b, path: str = "") -> list[str]:
+    """Where two results differ, field by field (for an assertion message)."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        return [d for k in sorted(set(a) | set(b), key=str)
+                for d in differences(a.get(k), b.get(k), f"{path}.{k}" if path else str(k))]
+    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
+        return [d for i, (x, y) in enumerate(zip(a, b)) for d in differences(x, y, f"{path}[{i}]")]
+    return [] if a == b else [f"{path}: {a!r} != {b!r}"]
 
 
 class Heard:

@@ -36,7 +36,7 @@ from pathlib import Path
 import pytest
 
 import netns
-from netns import SHORT_EPISODE, Lab, Probe, comparable, one_host_grind
+from netns import SHORT_EPISODE, Lab, Probe, comparable, differences, one_host_grind
 
 from decompgrind.services.recorder.files import iter_raw
 from decompgrind.shared import codec
@@ -169,16 +169,18 @@ def follower_ticks(path: Path) -> list[int]:
 
 
 def check_recording_to(lab: Lab, fault: Fault, lost_tick_bound: int = 0) -> list[Path]:
-    """The recording of the episode holds every tick from its start up to the
-    fault, less at most ``lost_tick_bound`` at its end. Stops the lab first,
-    so that the recorder closes its file."""
+    """The recording holds every tick from the episode's start up to the
+    fault, less at most ``lost_tick_bound`` at its end (over all the files:
+    the recorder splits at the episode's end marker, and what it had not
+    written yet goes into the next file). Stops the lab first, so that the
+    recorder closes its files."""
     lab.close()
     files = sorted(lab.recordings.glob("*.mcap"), key=lambda p: p.stat().st_mtime)
     episode = [p for p in files if f"{WORKPIECE}." in p.name]
     assert episode, [p.name for p in files]
-    ticks = follower_ticks(episode[0])
-    first = ticks[0]
-    upto = [k for k in ticks if k <= fault.tick]
+    first = follower_ticks(episode[0])[0]
+    ticks = sorted({k for p in files[files.index(episode[0]):] for k in follower_ticks(p)})
+    upto = [k for k in ticks if first <= k <= fault.tick]
     assert upto == list(range(first, upto[-1] + 1)), "a gap in the recording before the fault"
     assert upto[-1] >= fault.tick - lost_tick_bound, (upto[-1], fault.tick)
     return files
@@ -203,7 +205,7 @@ def test_kill_gcsp_while_planning_resumes_the_same_episode(labs, tmp_path):
     finally:
         reference.kill()
     assert result["returncode"] == 0 and result["ok"], result
-    assert comparable(result) == comparable(one)
+    assert comparable(result) == comparable(one), differences(comparable(result), comparable(one))[:20]
     # while gcsp was away nothing moved: no ticks answered, the clock stood at the fault
     restarted_wall = fault.wall + back_s
     between = [m for w, m in probe.timed("hw/follower/state") if fault.wall < w < restarted_wall]

@@ -11,7 +11,7 @@ wherever its processes are.
 from __future__ import annotations
 
 import netns
-from netns import SHORT_EPISODE, Lab, comparable, one_host_grind
+from netns import SHORT_EPISODE, Lab, comparable, differences, one_host_grind
 
 from decompgrind.services.recorder.files import iter_raw
 from decompgrind.shared import codec
@@ -37,7 +37,7 @@ def test_three_hosts_grind_exactly_like_one(tmp_path):
         reference.kill()
     assert one["returncode"] == 0, one.get("error") or one
     assert split["ok"] and split["segments"] and split["updates"] == 1
-    assert comparable(split) == comparable(one)
+    assert comparable(split) == comparable(one), differences(comparable(split), comparable(one))[:20]
     # the ops host recorded the episode: every segment's follower states crossed the hosts into it
     assert len(recordings) == 1
     ticks = [codec.decode(data)["t"] for topic, data, _ in iter_raw(recordings[0])
