@@ -67,7 +67,7 @@ def random_checkpoint(hidden: int, layers: int) -> Checkpoint:
                          in_std=np.array([0.006, 1e-4, 1e-3, 1e-4, 3.0, 1.5]), out_mean=np.zeros(6),
                          out_std=np.array([1e-4, 1e-5, 1e-4, 1e-5, 1.0, 0.5]),
                          zl_std=np.array([0.006, 1e-4, 1e-3, 1e-4, 3.0, 1.5]),
-                         skip=np.array([1.0, 0.0, 1.0, 0.0, -1.0, -1.0]))
+                         skip=np.array([1.0, 0.0, 1.0, 0.0, 0.0, 0.0]))
     return Checkpoint(path=None, model_id=f"random-{layers}x{hidden}", arch=arch, net=net, norm=norm,
                       output_lo=np.array([-0.03, -1e-3, -0.01, -1e-3, 0.0, -10.0]),
                       output_hi=np.array([0.0, 1e-3, 0.01, 1e-3, 20.0, 0.0]), settings={"decimation": 50},

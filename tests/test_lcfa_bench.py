@@ -15,7 +15,7 @@ def test_bench_lcfa_json_has_the_documented_fields():
                            "--ticks", "12"], capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     out = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert out["architecture"] == "lstm 4x512"
+    assert out["architecture"] == "lstm 4x512 residual"
     assert out["threads"]["torch_threads"] == 1
     for key in ("step_ms", "step_cpu_ms", "torch_module_step_ms", "torch_module_no_onednn_step_ms",
                 "service_tick_ms"):

@@ -99,13 +99,13 @@ def test_checkpoint_for_another_architecture_fails_clearly(tmp_path):
     claimed = _rewrite(small, tmp_path / "claimed.pt", architecture={**model.asdict(Architecture()), "hidden": 512,
                                                                       "layers": 4})
     with pytest.raises(CheckpointError, match=r"claimed\.pt: weights do not match the declared architecture "
-                                              r"\(lstm 4x512\)"):
+                                              r"\(lstm 4x512 residual\)"):
         model.load_checkpoint(claimed)
     gru = _rewrite(small, tmp_path / "gru.pt", architecture={**model.asdict(Architecture()), "kind": "gru"})
     with pytest.raises(CheckpointError, match=r"gru\.pt: bad metadata: architecture kind 'gru' is not supported"):
         model.load_checkpoint(gru)
-    with pytest.raises(CheckpointError, match=r"small\.pt: checkpoint is for lstm 2x16, "
-                                              r"expected lstm 4x512"):
+    with pytest.raises(CheckpointError, match=r"small\.pt: checkpoint is for lstm 2x16 residual, "
+                                              r"expected lstm 4x512 residual"):
         model.load_checkpoint(small, expect=Architecture())
 
 
@@ -133,3 +133,20 @@ def test_checkpoint_that_does_not_match_its_metadata_fails_clearly(tmp_path):
     bad_skip = _rewrite(good, tmp_path / "bad-skip.pt", normalization={**blob["normalization"], "skip": [0.5] * 6})
     with pytest.raises(CheckpointError, match=r"bad-skip\.pt: bad metadata: normalization\.skip must hold"):
         model.load_checkpoint(bad_skip)
+
+
+def test_skip_is_chosen_from_the_data_and_never_for_forces():
+    rng = np.random.default_rng(0)
+    n = 2000
+    x_f = rng.uniform(-0.02, 0.0, n)          # the follower moves over 20 mm
+    gap = 0.004 + 0.001 * rng.normal(size=n)   # the leader leads by about 4 mm
+    f_n = 5 + rng.normal(size=n)
+    z_f = np.stack([x_f, 1e-3 * rng.normal(size=n), 1e-3 * rng.normal(size=n), 1e-3 * rng.normal(size=n),
+                    -f_n, 0.6 * f_n], axis=1)
+    z_l = np.stack([x_f + gap, 1e-5 * rng.normal(size=n), z_f[:, 2] + 1e-5 * rng.normal(size=n),
+                    1e-5 * rng.normal(size=n), f_n, -0.6 * f_n], axis=1)
+    norm = Normalization.fit(z_f, z_l, residual=True)
+    # x0 and dx0 follow the follower (skip); x1, dx1 are held by the hand (no skip); forces never
+    np.testing.assert_array_equal(norm.skip, [1, 0, 1, 0, 0, 0])
+    assert norm.out_mean[0] == pytest.approx(0.004, abs=2e-4)   # the network predicts the gap
+    np.testing.assert_array_equal(Normalization.fit(z_f, z_l, residual=False).skip, np.zeros(6))

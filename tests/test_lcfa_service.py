@@ -36,7 +36,7 @@ def small_checkpoint(path, seed: int = 0, out_range: float = 50.0) -> str:
     net = LCFANet(Architecture(hidden=24, layers=2))
     norm = Normalization(in_mean=np.array([-0.01, 0, 1e-3, 0, -8, 4]), in_std=np.array([0.01, 1e-3, 1e-3, 1e-3, 2, 1]),
                          out_mean=np.zeros(6), out_std=np.array([1e-3, 1e-3, 1e-3, 1e-3, 1, 1]), zl_std=np.ones(6),
-                         skip=np.array([1.0, 0.0, 1.0, 0.0, -1.0, -1.0]))
+                         skip=np.array([1.0, 0.0, 1.0, 0.0, 0.0, 0.0]))
     model.save_checkpoint(path, net, norm, np.full(6, -out_range), np.full(6, out_range), {"decimation": 50}, [])
     return str(path)
 

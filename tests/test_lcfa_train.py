@@ -39,11 +39,13 @@ def test_validation_loss_far_below_trivial_predictors(trained):
     _path, result = trained
     # loss units: squared error of each z_l number over its spread, averaged. The mean
     # predictor scores ~1 by construction; the bilateral mirror (z_l = z_f with forces
-    # negated) knows the contact but not the person's delayed reaction to F_T. Measured
-    # here: about 55x below the mean predictor, 5x below the mirror; f0 RMSE about 0.35 N.
+    # negated) knows the contact but not the person's delayed reaction to F_T; the skip
+    # alone is the policy with a silent network. Measured here: about 80x below the mean
+    # predictor, 7x below the mirror, 30x below the skip; f0 RMSE about 0.3 N.
     assert result["held_out"] and result["val_episodes"] == 1
     assert result["val_loss"] < result["baseline_mean_loss"] / 20, result
-    assert result["val_loss"] < result["baseline_mirror_loss"] / 2.5, result
+    assert result["val_loss"] < result["baseline_mirror_loss"] / 3, result
+    assert result["val_loss"] < result["baseline_skip_loss"] / 5, result   # the network, not just the skip
     # the number that matters for the controller: the normal force on the leader (f0), in N
     assert result["val_rmse"][4] < 0.5, result
 

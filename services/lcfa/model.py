@@ -8,13 +8,14 @@ with (h, c) carried across ticks, so the n-step window of
 (window_imitation) is the recurrent state, trained with truncated
 back-propagation over n steps.
 
-An option (``residual``, off by default): for the numbers of z_l that the
-bilateral mirror of the follower explains (x_l = x_f, F_l = -F_f; chosen
-from the training data: where the residual varies less than the state
-itself), the linear layer predicts the leader's deviation from the mirror,
-a fixed skip connection. It lowers the open-loop loss but in closed loop
-the policy then copies the follower's force back (a low-force fixed
-point), so the paper's direct prediction is the default.
+``residual`` (on by default): for the positions and velocities of z_l that
+the bilateral mirror of the follower explains (x_l = x_f; chosen from the
+training data: where the residual varies less than the state itself), the
+linear layer predicts the leader's deviation from the follower (the gap
+that carries the force), a fixed skip connection without parameters; the
+objective is still least squares on z_l. Never for the forces: with
+F_l = -F_f as a skip the closed-loop policy copies the follower's force
+back (a low-force fixed point; docs/lcfa.md).
 
 Checkpoint: ``torch.save`` of a plain dict (tensors and plain values only, so
 it loads with ``weights_only=True``) holding the architecture, weights,
@@ -67,7 +68,7 @@ class Architecture:
     input_size: int = STATE_SIZE
     output_size: int = STATE_SIZE
     kind: str = KIND
-    residual: bool = False       # skip the bilateral mirror where it explains z_l (see the module doc)
+    residual: bool = True        # skip the bilateral mirror for x and dx where it explains z_l (module doc)
 
     def check(self) -> "Architecture":
         if self.kind != KIND:
@@ -100,7 +101,8 @@ class Architecture:
 class Normalization:
     """Affine maps around the network: it sees (z_f - in_mean) / in_std and
     outputs (z_l - skip * z_f - out_mean) / out_std, where ``skip`` is the
-    bilateral mirror (MIRROR) on the numbers it explains and 0 elsewhere.
+    bilateral mirror (MIRROR) on the positions and velocities it explains
+    and 0 elsewhere.
     ``zl_std`` scales the loss (least squares on z_l, each number in units of
     its spread)."""
     in_mean: np.ndarray
@@ -120,6 +122,7 @@ class Normalization:
         skip = np.zeros(STATE_SIZE)
         if residual:
             explained = (z_l - MIRROR * z_f).std(0) < z_l.std(0)
+            explained[4:] = False   # never the forces: the leader's force is the action to learn
             skip[explained] = MIRROR[explained]
         out = z_l - skip * z_f
         return cls(inputs.mean(0), _spread(inputs), out.mean(0), _spread(out), _spread(z_l), skip)

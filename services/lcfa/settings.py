@@ -19,7 +19,7 @@ DEFAULTS = {
         "val_fraction": 0.2,   # share of episodes held out (at least one when there are two or more)
         "phases": 10,          # decimation phases used as extra training sequences (1 = only seq % 50 == 0)
         "grad_clip": 1.0,
-        "shift_mm": 0.0,       # random normal-position offset per training sequence (train.shift_positions)
+        "shift_mm": 15.0,      # random normal-position offset per training sequence (train.shift_positions)
         "input_noise": 0.0,    # Gaussian noise on the inputs while training, in units of each input's spread
         "seed": 0,
         "threads": 0,          # torch threads for training (0: torch's default); small models train faster on 1

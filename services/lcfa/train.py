@@ -249,9 +249,8 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--threads", type=int, help="torch threads (0: torch's default)")
     parser.add_argument("--shift-mm", type=float, help="random normal-position offset per training sequence")
     parser.add_argument("--input-noise", type=float, help="input noise in units of each input's spread")
-    parser.add_argument("--residual", action="store_true",
-                        help="skip the bilateral mirror where it explains z_l (lower open-loop loss, but the "
-                             "closed loop copies the follower's force: see docs/lcfa.md)")
+    parser.add_argument("--no-residual", action="store_true",
+                        help="predict x_l and dx_l directly, not as the follower's plus a gap (see docs/lcfa.md)")
     parser.add_argument("--json", action="store_true", help="print the result as one JSON object")
     parser.add_argument("--quiet", action="store_true", help="no per-epoch progress")
     add_settings_args(parser)
@@ -265,7 +264,7 @@ def main(argv: list[str]) -> int:
     tc = lc["train"]
     pick = lambda value, default: default if value is None else value  # noqa: E731
     arch = Architecture(hidden=pick(args.hidden, lc["hidden"]), layers=pick(args.layers, lc["layers"]),
-                        residual=args.residual)
+                        residual=not args.no_residual)
     tcfg = TrainConfig(window=pick(args.window, lc["window"]), epochs=pick(args.epochs, tc["epochs"]),
                        lr=pick(args.lr, tc["lr"]), batch=tc["batch"], patience=pick(args.patience, tc["patience"]),
                        grad_clip=tc["grad_clip"], seed=pick(args.seed, tc["seed"]),
