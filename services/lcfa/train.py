@@ -277,6 +277,7 @@ def main(argv: list[str]) -> int:
         arch.check()
         if tcfg.window < 1 or tcfg.epochs < 1:
             raise ValueError("--window and --epochs must be at least 1")
+        resolve_device(tcfg.device)   # a CUDA device that is not there fails here, not after loading
         paths = expand(args.recordings)
         ds = build_dataset(paths, decimation=lc["decimation"], phases=pick(args.phases, tc["phases"]),
                            val_fraction=tc["val_fraction"], seed=tcfg.seed, residual=arch.residual,
