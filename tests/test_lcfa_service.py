@@ -35,7 +35,7 @@ def small_checkpoint(path, seed: int = 0, out_range: float = 50.0) -> str:
     torch.manual_seed(seed)
     net = LCFANet(Architecture(hidden=24, layers=2))
     norm = Normalization(in_mean=np.array([-0.01, 0, 1e-3, 0, -8, 4]), in_std=np.array([0.01, 1e-3, 1e-3, 1e-3, 2, 1]),
-                         out_mean=np.zeros(6), out_std=np.array([1e-3, 1e-3, 1e-3, 1e-3, 1, 1]), zl_std=np.ones(6),
+                         out_mean=np.array([0, 0, 0, 0, 8.0, -4.0]), out_std=np.array([1e-3, 1e-3, 1e-3, 1e-3, 1, 1]), zl_std=np.ones(6),
                          skip=np.array([1.0, 0.0, 1.0, 0.0, 0.0, 0.0]))
     model.save_checkpoint(path, net, norm, np.full(6, -out_range), np.full(6, out_range), {"decimation": 50}, [])
     return str(path)
@@ -68,7 +68,7 @@ def test_policy_suppresses_non_finite_and_clips_out_of_range(tmp_path):
     outs = [o for o in outs if o is not None]
     assert [o.seq for o in outs] == list(range(0, 501, 50))
     assert all(((o.z_l_hat >= policy.lo) & (o.z_l_hat <= policy.hi)).all() for o in outs)
-    assert policy.clipped > 0          # the forces (about 8 N) are outside this model's +-0.5 range
+    assert policy.clipped > 0          # the leader forces (about 8 N, -4 N) are outside this model's +-0.5 range
 
     class Broken:                       # an engine that goes numerically wrong
         def step(self, z):

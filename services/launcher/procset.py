@@ -112,19 +112,22 @@ class ProcessSet:
 
     # -- lifecycle
     def start(self, timeout: float = 60.0) -> "ProcessSet":
+        # Supervise from the first spawn: a service that crashes while the
+        # others are still starting is restarted, not waited for in vain.
+        self._watcher = threading.Thread(target=self._watch, daemon=True, name="launcher-watch")
+        self._watcher.start()
         try:
             for name in self.services:
                 child = Child(name, self._cmd(name), self.log_dir / f"{name}.log" if self.log_dir else None)
-                self.children[name] = child
-                self._spawn(child)
+                with self._lock:
+                    self.children[name] = child
+                    self._spawn(child)
                 if name == "router":
                     self.wait_ready(["router"], timeout)
             self.wait_ready(self.services, timeout)
         except BaseException:
             self.stop()
             raise
-        self._watcher = threading.Thread(target=self._watch, daemon=True, name="launcher-watch")
-        self._watcher.start()
         return self
 
     def session(self) -> zenoh.Session:
@@ -148,7 +151,7 @@ class ProcessSet:
                     return
                 for name in missing:
                     child = self.children.get(name)
-                    if child and child.proc and child.proc.poll() is not None and not self.restart:
+                    if child and child.proc and child.proc.poll() is not None and (child.given_up or not self.restart):
                         raise LaunchError(f"{name} exited with code {child.proc.returncode} before it was ready"
                                           + self._log_hint(name))
                 if time.monotonic() > deadline:
