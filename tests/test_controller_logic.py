@@ -335,6 +335,29 @@ def scripted_policy(force_n, stop_after_s=None, model_lost_at=None):
     return on_step
 
 
+def test_lockstep_policy_tick_waits_for_the_setpoint_of_its_policy_tick():
+    """A segment that starts between policy ticks waits for the setpoint of
+    the policy tick before it (not whichever has arrived), so a lockstep
+    episode never depends on how fast a setpoint travelled."""
+    cfg = settings()
+    cell = Cell((-0.022, 0.0, 0.0, 0.0, 0.0, 0.0), face_mm=20.0)
+    sup = supervisor.Supervisor(cfg, "lockstep")
+    sup.lcfa_alive = True
+    leader, follower = cell.arms()
+    assert not sup.needs_setpoint(51)                 # no policy job: nothing to wait for
+    sup.start_segment(request("policy", plane=(0.0, 0.0, 18.0)), cell.t, leader, follower)
+    assert not sup.needs_setpoint(51)                 # approaching: the policy does not drive yet
+    sup.job.phase = "grind"                           # in contact, say from tick 51 on
+    assert sup.freshness.due_tick(51) == 50 and sup.freshness.due_tick(100) == 100
+    assert sup.needs_setpoint(51)                      # none held
+    for held in (0, 10450):                           # an older policy tick's, a previous episode's
+        sup.setpoint = modes.Setpoint(held, held / 1000, (0,) * 6, "m", 0.0)
+        assert sup.needs_setpoint(51), held
+    sup.setpoint = modes.Setpoint(50, 0.05, (0,) * 6, "m", 0.0)
+    assert not any(sup.needs_setpoint(k) for k in range(50, 100))
+    assert sup.needs_setpoint(100)
+
+
 def lockstep_wait(sup, k):
     """The loop's lockstep rule: a policy tick whose setpoint did not come is waited out."""
     return sup.needs_setpoint(k)

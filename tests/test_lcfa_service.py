@@ -98,10 +98,13 @@ def test_service_answers_each_policy_tick_like_the_offline_policy(tmp_path, rout
     path = small_checkpoint(tmp_path / "m.pt")
     start_service("lcfa", "--clock", "lockstep", "--set", f'lcfa.model="{path}"', "--set", 'lcfa.device="cpu"')
     setpoints = Setpoints(zsession)
-    # the stream: 0..299, then the clock jumps (an observation), then 2000..2150
-    seqs = list(range(0, 300)) + list(range(2000, 2151))
+    # the stream: the cell's tick 0 before a reset (re-sent once), then the
+    # reset cell's 0..299 (the same seq 0, another state: a new stream), then
+    # the clock jumps (an observation), then 2000..2150
+    seqs = [0] + list(range(0, 300)) + list(range(2000, 2151))
     rng = np.random.default_rng(5)
     messages = [state(s, rng) for s in seqs]
+    messages.insert(1, messages[0])          # the re-sent waiting tick: a duplicate
     bad = [b"\x93not a map", codec.encode({**messages[10], "f": [math.nan, 0.0]}),
            codec.encode({k: v for k, v in messages[10].items() if k != "pose"})]
     pub = zsession.declare_publisher(STATE, congestion_control=zenoh.CongestionControl.BLOCK)
@@ -109,22 +112,23 @@ def test_service_answers_each_policy_tick_like_the_offline_policy(tmp_path, rout
         pub.put(payload)
     for i, msg in enumerate(messages):
         pub.put(codec.encode(msg))
-        if i == 100:
+        if msg["seq"] == 100:
             pub.put(codec.encode(msg))       # a duplicate of seq 100
     pub.undeclare()
 
     offline = Policy(model.load_checkpoint(path), device="cpu", decimation=50)
-    expected = [o for o in (offline.push(m["seq"], arm_z(m)) for m in messages) if o is not None]
+    expected = [o for o in (offline.push(m["seq"], arm_z(m)) for m in messages[:1] + messages[2:]) if o is not None]
     got = setpoints.wait_for(len(expected))
-    assert [g["seq"] for g in got] == [o.seq for o in expected] == [0, 50, 100, 150, 200, 250, 2000, 2050, 2100, 2150]
+    assert [g["seq"] for g in got] == [o.seq for o in expected] == [0, 0, 50, 100, 150, 200, 250, 2000, 2050, 2100, 2150]
+    assert expected[1].fresh                  # the reset cell's stream started over
     for g, o in zip(got, expected):
         np.testing.assert_allclose(g["z_l_hat"], o.z_l_hat, rtol=0, atol=1e-12)
         assert g["t_state"] == g["seq"] / 1000.0 and g["t"] == g["t_state"]    # lockstep: no time passes
         assert g["model_id"] == offline.model_id
     status = zquery(zsession, "grind/cell0/lcfa/status")
     assert status["model"] == offline.model_id and status["device"] == "cpu"
-    assert status["rejected"]["hw/follower/state"] == 4        # 3 malformed + 1 duplicate
-    assert status["resets"] == 2 and status["published"] == 10 and status["suppressed"] == 0
+    assert status["rejected"]["hw/follower/state"] == 5        # 3 malformed + 2 duplicates
+    assert status["resets"] == 3 and status["published"] == 11 and status["suppressed"] == 0
     assert "duplicate" in status["last_rejection"]["hw/follower/state"]
 
 

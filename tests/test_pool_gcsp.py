@@ -99,15 +99,23 @@ def test_four_cells_on_two_replicas_every_query_answered_once(router, start_serv
     try:
         for t in threads:
             t.start()
-        # strike once both replicas have planned, at one that is planning now
+        # strike once both replicas have planned, at one that published a plan
+        # a moment ago and has taken the next: it dies early in that plan,
+        # holding a query it has not answered (striking at any busy moment
+        # could hit the end of a plan, answered before the kill lands)
         deadline = time.monotonic() + 120
+        seen, status, busy = 0, [], []
         while True:
-            status = replicas_status(zsession)
-            busy = [st for st in status if st["busy"]]
-            if busy and len({r for _, r in planned}) == 2:
-                break
             assert time.monotonic() < deadline, f"both replicas never worked: {status}, {planned}"
-            time.sleep(0.02)
+            if len(planned) > seen and len({r for _, r in planned}) == 2:
+                seen = len(planned)
+                just_done = planned[-1][1]
+                status = replicas_status(zsession)
+                busy = [st for st in status if st["busy"] and st["replica"] == just_done
+                        and st["taken"] > sum(1 for _, r in planned if r == just_done)]
+                if busy:
+                    break
+            time.sleep(0.005)
         victim = next(r for r in replicas if r.proc.pid == busy[0]["pid"])
         victim.kill()
         before_kill = list(planned)

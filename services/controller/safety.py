@@ -57,6 +57,13 @@ class PolicyFreshness:
         """Lockstep: at this tick the loop must have the setpoint of this very tick."""
         return k % self.decimation == 0
 
+    def due_tick(self, k: int) -> int:
+        """Lockstep: the policy tick whose setpoint drives tick k (the latest
+        at or before it). Also a segment that starts between policy ticks
+        waits for it, so that what drives it never depends on how fast the
+        setpoint travelled."""
+        return k - k % self.decimation
+
 
 def check_setpoint(msg: dict, cfg: dict) -> None:
     """Raise BadMessage for a setpoint that no arm may follow (the schema has

@@ -7,8 +7,10 @@
   absolute deadlines; every cycle reads the latest states and sends a
   command to both arms (a hold when idle, a brake when e-stopped).
 - lockstep (docs/architecture.md, "Clocks"): event-driven. A tick is
-  answered only while a job (segment, move) runs; at a policy tick
-  (k % decimation == 0) the loop first waits for the setpoint with seq == k.
+  answered only while a job (segment, move) runs; in a policy segment tick
+  k first waits for the setpoint of its policy tick k - k % decimation (the
+  setpoint with that seq), also when the segment starts between policy
+  ticks, so the episode never depends on how fast a setpoint travelled.
 - ``ctl/segment`` and ``ctl/move`` handlers run in Zenoh's callback threads:
   they hand the request to the loop and wait for the job's reply (the
   client needs a query timeout longer than the job).
@@ -342,7 +344,7 @@ class Controller:
         return cyc
 
     def wait_setpoint(self, k: int) -> bool:
-        """Lockstep: wait for the setpoint of tick k. False when it did not come
+        """Lockstep: wait for the setpoint of policy tick k. False when it did not come
         in time; True when it came or when waiting no longer makes sense (lcfa
         gone, e-stop, stopping): the supervisor's step sorts those out."""
         deadline = time.monotonic() + self.cfg["lockstep_setpoint_wait_s"]
@@ -448,7 +450,7 @@ class Controller:
                 if unanswered:
                     waited_out = False
                     if self.sup.needs_setpoint(follower.seq):
-                        waited_out = not self.wait_setpoint(follower.seq)
+                        waited_out = not self.wait_setpoint(self.sup.freshness.due_tick(follower.seq))
                         self.take_inputs(leader, follower)
                     start, cpu0 = time.perf_counter(), time.thread_time()
                     self.command(leader, follower, time.monotonic(), waited_out)

@@ -77,9 +77,10 @@ class Supervisor:
         return self.job is not None
 
     def needs_setpoint(self, k: int) -> bool:
-        """Lockstep: this tick must wait for the setpoint computed from it."""
-        return (isinstance(self.job, SegmentRun) and self.job.needs_policy and self.freshness.due(k)
-                and (self.setpoint is None or self.setpoint.seq != k))
+        """Lockstep: this tick must wait for the setpoint of its policy tick
+        (``freshness.due_tick(k)``), not yet held."""
+        return (isinstance(self.job, SegmentRun) and self.job.needs_policy
+                and (self.setpoint is None or self.setpoint.seq != self.freshness.due_tick(k)))
 
     def start_segment(self, request: dict, t: float, leader: Arm, follower: Arm) -> dict | None:
         """Start a segment; returns an immediate reply when it is refused for a

@@ -10,14 +10,17 @@ time plus the step's compute time on the wall clock.
 Started without a usable model (setting ``model = ""``, a missing file, a
 checkpoint that fails its checks) it stays up, answers ``lcfa/status`` with
 ``{"model": null, "reason": ...}`` and publishes nothing; the controller then
-refuses policy segments (``no_policy``). A duplicate follower state is
-rejected and counted like a malformed one; a seq that jumps resets the
-recurrent state (see stream.py).
+refuses policy segments (``no_policy``). A duplicate follower state (a
+re-sent lockstep tick) is rejected and counted like a malformed one; a seq
+that jumps or goes back, or the same seq with another state (the cell reset
+while its tick 0 waited), resets the recurrent state (see stream.py).
 """
 from __future__ import annotations
 
 import logging
 import threading
+
+import numpy as np
 
 from decompgrind.shared.codec import BadMessage
 from decompgrind.shared.runtime import Node
@@ -61,6 +64,7 @@ class LcfaServer:
         self.policy, self.reason = load_policy(cfg)
         self.lockstep = node.clock == "lockstep"
         self.last_seq: int | None = None
+        self.last_z: np.ndarray | None = None
         self.published = 0
         self._lock = threading.Lock()
         self.pub = node.publisher("lcfa/setpoint")
@@ -72,13 +76,20 @@ class LcfaServer:
 
     def on_state(self, msg: dict) -> None:
         seq = msg["seq"]
+        z = arm_z(msg)
         with self._lock:
             if seq == self.last_seq:
-                raise BadMessage(f"seq {seq}: duplicate follower state")
-            self.last_seq = seq
+                # a re-sent lockstep tick carries the same state (only its t may
+                # have been charged); the same seq with another state is a new
+                # stream: the cell was reset while its tick 0 was waiting
+                if np.array_equal(z, self.last_z):
+                    raise BadMessage(f"seq {seq}: duplicate follower state")
+                if self.policy is not None:
+                    self.policy.reset()
+            self.last_seq, self.last_z = seq, z
             if self.policy is None:
                 return
-            out = self.policy.push(seq, arm_z(msg))
+            out = self.policy.push(seq, z)
             if out is None:
                 return
             t = msg["t"] if self.lockstep else msg["t"] + out.compute_s
