@@ -24,7 +24,9 @@ demonstrator on the leader, recorded by the recorder, one file per episode:
   two planes per episode, until the demonstrated grinding time matches the
   WP-T set's ("total number of training steps comparable").
 
-Each artefact records what made it (seeds, settings, files) next to it.
+Every demonstration runs on the perturbed belt of ``collect --perturb 0.3``
+(DEMO_PERTURB). Each artefact records what made it (seeds, settings, files)
+next to it.
 """
 from __future__ import annotations
 
@@ -45,6 +47,11 @@ BIN = Path(sys.executable).with_name("decompgrind")
 WP_T = ("WP-T1", "WP-T2")
 WP_E = ("WP-E1", "WP-E2", "WP-E3")
 CONTACT_N = 0.3          # normal force that counts as contact (the controller's contact_n)
+# Every demonstration is made on a belt whose grit wanders by 30 % at 1 Hz
+# (`decompgrind collect --perturb 0.3`): on a steady belt the demonstrator
+# hardly corrects the force and a policy learns too little of the feedback
+# from F_T (docs/lcfa.md, "Closed loop").
+DEMO_PERTURB = 0.3
 
 
 class AssetError(RuntimeError):
@@ -73,13 +80,14 @@ def demo_speed_from_states(follower_z: np.ndarray, contact_n: float = CONTACT_N)
 
 class Assets:
     def __init__(self, root: Path, *, clock: str = "lockstep", demos_per_workpiece: int = 5,
-                 continuous_demos: int = 2, train_args: list[str] | None = None,
+                 continuous_demos: int = 2, perturb: float = DEMO_PERTURB, train_args: list[str] | None = None,
                  overrides: list[str] | None = None, log: Callable[[str], None] = print,
                  log_dir: Path | None = None, tag: str = ""):
         self.root = Path(root)
         self.clock = clock
         self.demos_per_workpiece = demos_per_workpiece
         self.continuous_demos = continuous_demos
+        self.perturb = perturb
         self.train_args = list(train_args or [])
         self.overrides = list(overrides or [])
         self.log = log
@@ -95,9 +103,10 @@ class Assets:
 
     # -- collection
     def _cell(self, out_dir: Path, services: list[str] | None = None) -> Cell:
+        from decompgrind.services.lcfa.collect import perturbation
         out_dir.mkdir(parents=True, exist_ok=True)
         return Cell(clock=self.clock, record=True, log_dir=self.log_dir, services=services,
-                    overrides=self.overrides + [f'recorder.dir="{out_dir.resolve()}"',
+                    overrides=self.overrides + perturbation(self.perturb) + [f'recorder.dir="{out_dir.resolve()}"',
                                                 f'recorder.prefix="{out_dir.name}"'])
 
     def _collect(self, name: str, runs: list[tuple[str, str, int, str, dict]], services: list[str] | None = None) -> list[dict]:

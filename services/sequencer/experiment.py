@@ -351,7 +351,8 @@ def main(argv: list[str]) -> int:
                      log_dir=Path(args.log_dir) if args.log_dir else None,
                      only_methods=tuple(args.methods.split(",")) if args.methods else (),
                      only_workpieces=tuple(args.workpieces.split(",")) if args.workpieces else (), say=say)
-    which = ["rq1", "rq2", "rq3", "rq4"] if args.which == "all" else [args.which]
+    # RQ2 first: it needs one policy and the shortest episodes; RQ3 and RQ4 need RQ1's Proposed runs
+    which = ["rq2", "rq1", "rq3", "rq4"] if args.which == "all" else [args.which]
     if args.fresh:
         for rq in which:
             for p in exp.runs_dir(rq).glob("*"):
