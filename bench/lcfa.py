@@ -29,6 +29,7 @@ from decompgrind.services.lcfa.cpu import limit_threads, pin
 from decompgrind.services.lcfa.model import Architecture, Checkpoint, LCFANet, Normalization, load_checkpoint
 from decompgrind.services.lcfa.policy import Policy
 from decompgrind.services.lcfa.step import FusedStep, TorchStep
+from decompgrind.shared import realtime
 
 GOAL_MEDIAN_MS, GOAL_P99_MS = 1.5, 3.0
 
@@ -104,10 +105,13 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--layers", type=int, default=lcfa_settings.DEFAULTS["layers"])
     parser.add_argument("--cpu", type=int, help="pin to this core (default: one thread, wherever the scheduler "
                                                 "puts it: pinned, a loaded core cannot be left)")
+    parser.add_argument("--fifo", type=int, default=0, metavar="P",
+                        help="time under SCHED_FIFO priority P, as the service runs with lcfa.fifo_priority")
     args = parser.parse_args(argv)
 
     affinity = pin([args.cpu] if args.cpu is not None else [])
     threads = limit_threads(1)
+    fifo = realtime.prepare(fifo_priority=args.fifo)["fifo"] if args.fifo > 0 else False
     try:
         ckpt = load_checkpoint(args.model) if args.model else random_checkpoint(args.hidden, args.layers)
     except ValueError as exc:
@@ -128,6 +132,7 @@ def main(argv: list[str]) -> int:
     at_tick, between = service_path(ckpt, zs, args.ticks)
     result = {
         "model": ckpt.model_id, "architecture": ckpt.arch.describe(), "cpu": affinity, "threads": threads,
+        "fifo_priority": args.fifo if fifo else 0,
         "step_ms": fused, "step_cpu_ms": stats_ms(fused_cpu), "torch_module_step_ms": torch_default, "torch_module_no_onednn_step_ms": torch_plain,
         "speedup_vs_torch_module": torch_default["median"] / fused["median"],
         "max_rate_hz": 1000.0 / fused["p99"], "throughput_hz": 1000.0 / fused["mean"],

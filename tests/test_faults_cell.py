@@ -318,8 +318,12 @@ def test_kill_sequencer_mid_segment_the_segment_ends_safely(labs):
     assert ended[0]["detail"] == "reason=duration_elapsed"
     # every state up to the end heard (ctl/state is data, the event outruns it)
     probe.wait(lambda h: any(m["t"] >= ended[0]["t"] for m in h.messages("ctl/state")), 30, "the last ctl/state")
-    modes = [m["mode"] for m in probe.messages("ctl/state") if m["t"] >= fault.t]
-    assert "retract" in modes and modes[-1] == "retract"      # the last commanded tick retracted; idle after
+    tail = [(m["t"], m["mode"]) for m in probe.messages("ctl/state") if m["t"] >= fault.t]
+    modes = [mode for _, mode in tail]
+    # the last commanded tick retracted; idle after
+    assert "retract" in modes and modes[-1] == "retract", (
+        [tm for i, tm in enumerate(tail) if i == 0 or tail[i - 1][1] != tm[1]],
+        [(e["t"], e["kind"], e.get("detail")) for e in probe.events(since=fault.wall)])
     check_restarted(lab, probe, "sequencer", fault)
     check_force_limit(probe)
     check_recording_to(lab, fault)

@@ -41,8 +41,10 @@ def paper_policy(tmp_path_factory) -> Path:
     run("collect", "--workpiece", "WP-T1", "--workpiece", "WP-T2", "--episodes", "5", "--out", str(root / "demos"),
         "--perturb", "0.3", timeout=3600)
     model = root / "lcfa-wp-t.pt"
-    run("train", "--recordings", str(root / "demos"), "--out", str(model), "--epochs", "60", "--phases", "5",
-        "--threads", "1", "--quiet", "--set", "lcfa.train.patience=15", timeout=4 * 3600)
+    # the recipe measured in docs/lcfa.md ("Closed loop"): 40 epochs leave the
+    # policy nearly blind to F_T (it keeps WP-T1's normal force everywhere)
+    run("train", "--recordings", str(root / "demos"), "--out", str(model), "--epochs", "150", "--phases", "2",
+        "--patience", "20", "--quiet", timeout=4 * 3600)
     return model
 
 
@@ -65,3 +67,5 @@ def test_paper_size_policy_keeps_the_tangential_force_near_4_n(paper_policy):
         assert m["end"] == "surface_reached", (wp, m)
         assert 3.0 <= m["ft_mean"] <= 5.0, (wp, m)
         assert m["ft_max"] < 9.0 and m["in_limit_ratio"] == 1.0, (wp, m)
+    # the adaptation itself: less normal force on the larger, denser part
+    assert measured["WP-S5"]["fn_mean"] < measured["WP-S1"]["fn_mean"] - 0.3, measured

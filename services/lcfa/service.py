@@ -22,6 +22,7 @@ import threading
 
 import numpy as np
 
+from decompgrind.shared import realtime
 from decompgrind.shared.codec import BadMessage
 from decompgrind.shared.runtime import Node
 from decompgrind.shared.settings import resolve_path
@@ -35,11 +36,13 @@ log = logging.getLogger("decompgrind.lcfa")
 
 
 def prepare(settings: dict) -> None:
-    """Before Zenoh starts its threads: cap the thread pools, pin if asked."""
+    """Before Zenoh starts its threads: cap the thread pools, pin and raise
+    the scheduling priority if asked (threads inherit both)."""
     cfg = settings["lcfa"]
     got = limit_threads(max(1, int(cfg["threads"])))
     cpus = pin(list(cfg["cpus"]))
-    log.info("inference threads %s, affinity %s", got, cpus)
+    rt = realtime.prepare(fifo_priority=int(cfg["fifo_priority"])) if cfg["fifo_priority"] > 0 else {"fifo": False}
+    log.info("inference threads %s, affinity %s, SCHED_FIFO %s", got, cpus, rt["fifo"])
 
 
 def load_policy(cfg: dict) -> tuple[Policy | None, str]:

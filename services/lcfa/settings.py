@@ -6,6 +6,8 @@ DEFAULTS = {
     "device": "auto",          # auto (cuda when available) | cpu | cuda | cuda:N
     "threads": 1,              # CPU threads for inference (the paper's figure is per step on one core)
     "cpus": [],                # pin the service to these CPUs (empty: leave affinity alone)
+    "fifo_priority": 0,        # SCHED_FIFO priority for the service (0: normal scheduling); the
+                               # policy tick then is not preempted by the host's other work
     "decimation": 50,          # control ticks per policy step: 1 kHz / 50 = 20 Hz
     "window": 20,              # n: policy steps of truncated back-propagation through time
     "hidden": 512,             # LSTM units per layer (paper: 512)

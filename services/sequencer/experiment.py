@@ -335,12 +335,13 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--hidden", type=int, help="LSTM units per layer for training (default: lcfa's setting)")
     parser.add_argument("--layers", type=int, help="LSTM layers for training")
     parser.add_argument("--epochs", type=int, help="maximum training epochs")
+    parser.add_argument("--patience", type=int, help="early stopping: epochs without a better validation loss")
     parser.add_argument("--log-dir", help="service logs")
     add_settings_args(parser)
     args = parser.parse_args(argv)
     say = lambda text: print(text, file=sys.stderr, flush=True)  # noqa: E731
     train_args = list(EXPERIMENT_TRAINING)
-    for flag in ("hidden", "layers", "epochs"):
+    for flag in ("hidden", "layers", "epochs", "patience"):
         if getattr(args, flag) is not None:
             train_args += [f"--{flag}", str(getattr(args, flag))]
     clock = args.clock or "lockstep"
