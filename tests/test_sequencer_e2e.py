@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from decompgrind.services.sequencer.assets import Assets
+from decompgrind.services.sequencer.report import progress_printer
 from decompgrind.services.sequencer.runner import Cell, lcfa_model_override
 
 REPO = Path(__file__).resolve().parents[1]
@@ -50,13 +51,22 @@ def test_grind_wp_s1_proposed_reaches_the_surface_under_the_force_limit(small_mo
 
 
 def test_same_seed_same_episode(small_model, tmp_path):
+    seen: list[dict] = []
     with Cell(overrides=lcfa_model_override(small_model), log_dir=tmp_path) as cell:
-        first = cell.run("WP-S1", "proposed", 7, "single")
+        first = cell.run("WP-S1", "proposed", 7, "single", progress=seen.append)
         again = cell.run("WP-S1", "proposed", 7, "single")
         other = cell.run("WP-S1", "proposed", 8, "single")
     for r in (first, again, other):
         r.pop("final_cloud", None)
     assert first["segments"][0]["reason"] == "surface_reached"
+    # the progress the command line prints: the episode's phases in cell time
+    assert {m["episode"] for m in seen} == {first["id"]} and "grind" in [m["phase"] for m in seen]
+    assert [m["t"] for m in seen] == sorted(m["t"] for m in seen)
+    lines: list[str] = []
+    show = progress_printer("[x]", lines.append)
+    for m in seen:
+        show(m)
+    assert lines and all(line.startswith("[x] t = ") for line in lines)
     assert first == again
     # a different seed draws different noise: the comparison above can fail
     assert other["segments"][0]["figures"] != first["segments"][0]["figures"]

@@ -22,7 +22,7 @@ from decompgrind.shared.settings import REPO_ROOT
 
 from . import methods
 from .assets import AssetError, Assets
-from .report import episode_lines, json_ready
+from .report import episode_lines, json_ready, progress_printer
 from .runner import Cell, RunFailed, lcfa_model_override
 
 
@@ -90,7 +90,8 @@ def grind_main(argv: list[str]) -> int:
         with Cell(clock=clock, cell=args.cell or "cell0", overrides=overrides, config_file=args.config,
                   record=args.record, log_dir=args.log_dir, endpoint=args.endpoint) as cell:
             result = cell.run(args.workpiece, args.method, args.seed, args.protocol, options,
-                              model=str(model) if model else None)
+                              model=str(model) if model else None,
+                              progress=None if args.json else progress_printer(f"[{args.method}]"))
     except RunFailed as exc:
         print(f"decompgrind grind: {exc}", file=sys.stderr)
         return 1
@@ -133,7 +134,8 @@ def demo_main(argv: list[str]) -> int:
     try:
         with Cell(clock=clock, cell=args.cell or "cell0", overrides=overrides, config_file=args.config, record=True,
                   log_dir=args.log_dir, endpoint=args.endpoint) as cell:
-            result = cell.run(args.workpiece, "proposed", args.seed, model=str(model))
+            result = cell.run(args.workpiece, "proposed", args.seed, model=str(model),
+                              progress=progress_printer("[demo]"))
     except RunFailed as exc:
         print(f"decompgrind demo: {exc}", file=sys.stderr)
         return 1

@@ -59,3 +59,22 @@ def episode_lines(r: dict) -> list[str]:
                      f"{s['reason']} after {f.get('duration_s', 0.0):.2f} s, F_T mean {f.get('ft_mean', 0.0):.2f} "
                      f"max {f.get('ft_max', 0.0):.2f} N, removed {f.get('removed_depth_mm', 0.0):.2f} mm")
     return lines
+
+
+def progress_printer(prefix: str, write=None):
+    """A ``Cell.run(progress=...)`` callback: one line per phase the episode
+    enters (cell time, update, phase, latest shape error), so a long episode
+    shows where it is."""
+    import sys
+    write = write or (lambda text: print(text, file=sys.stderr, flush=True))
+    last: list = [None]
+
+    def show(status: dict) -> None:
+        here = (status.get("k"), status.get("phase"))
+        if here == last[0]:
+            return
+        last[0] = here
+        err = status.get("shape_error")
+        write(f"{prefix} t = {status['t']:7.1f} s  update {status['k']:2d}  {status['phase']:<10s}"
+              + (f"  shape error {err:.3f}" if err is not None else ""))
+    return show

@@ -11,7 +11,7 @@ from __future__ import annotations
 import tomllib
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 import numpy as np
 
@@ -126,8 +126,10 @@ class Cell:
 
     def run(self, workpiece: str, method: str, seed: int = 0, protocol: str = "loop",
             options: dict | None = None, model: str | None = None, forces: bool = False,
-            timeout_s: float = 7200.0) -> dict:
-        """One episode; the sequencer's result map (plus ``forces`` when asked)."""
+            timeout_s: float = 7200.0, progress: Callable[[dict], None] | None = None) -> dict:
+        """One episode; the sequencer's result map (plus ``forces`` when asked).
+        ``progress`` gets every ``seq/status`` the episode publishes (its
+        phases, cell time and shape error), from Zenoh's thread."""
         from . import methods
         if methods.get(method).needs_policy:
             self.check_policy()
@@ -138,12 +140,22 @@ class Cell:
             req["model"] = model
         self.force.take()
         self.force.armed = forces
+        watch = None
+        if progress is not None:
+            def on_status(sample) -> None:
+                try:
+                    progress(codec.decode(sample.payload.to_bytes()))
+                except Exception:      # a progress line must never end the episode
+                    pass
+            watch = self.session.declare_subscriber(keys.key(self.cell, "seq/status"), on_status)
         try:
             reply = self.query("seq/run", req, timeout=timeout_s)
         except runtime.QueryFailed as exc:
             raise RunFailed(str(exc)) from None
         finally:
             self.force.armed = False
+            if watch is not None:
+                watch.undeclare()
         result = dict(reply["result"])
         if forces:
             result["forces"] = self.force.take()
