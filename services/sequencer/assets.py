@@ -58,6 +58,12 @@ class AssetError(RuntimeError):
     pass
 
 
+def demo_record(res: dict) -> dict:
+    """What a demonstration set keeps of each episode's result (episodes.json)."""
+    return {k: res[k] for k in ("id", "workpiece", "method", "seed", "protocol", "end", "grinding_time_s",
+                                "execution_time_s", "final_error", "initial_error", "segments")}
+
+
 # The demonstrations behind each training set: (workpiece, kind) pairs.
 SOURCES: dict[str, list[tuple[str, str]]] = {
     "wp-t": [(w, "single") for w in WP_T],
@@ -129,9 +135,7 @@ class Assets:
                     raise AssetError(f"demonstration {method} on {wp} (seed {seed}) failed: {exc}") from None
                 if not res["ok"]:
                     raise AssetError(f"demonstration {method} on {wp} (seed {seed}) ended: {res['end']}")
-                results.append({k: res[k] for k in ("id", "workpiece", "method", "seed", "protocol", "end",
-                                                    "grinding_time_s", "execution_time_s", "final_error",
-                                                    "initial_error", "segments")})
+                results.append(demo_record(res))
         self.log(f"[collect {name}] {len(runs)} demonstrations in {time.monotonic() - started:.0f} s wall")
         done_file.write_text(json.dumps(results, indent=1))
         return results
@@ -172,9 +176,7 @@ class Assets:
                     raise AssetError(f"demonstration on {workpiece} (seed {seed}) failed: {exc}") from None
                 if not res["ok"]:
                     raise AssetError(f"demonstration on {workpiece} (seed {seed}) ended: {res['end']}")
-                results.append({k: res[k] for k in ("id", "workpiece", "method", "seed", "protocol", "end",
-                                                    "grinding_time_s", "execution_time_s", "final_error",
-                                                    "initial_error", "segments")})
+                results.append(demo_record(res))
                 total += res["grinding_time_s"]
                 seed += 1
         done_file.write_text(json.dumps(results, indent=1))
