@@ -253,7 +253,7 @@ def test_policy_freshness_by_clock():
     assert wall.fresh(sp, 0, 10.09) and not wall.fresh(sp, 0, 10.11)
     lock = safety.PolicyFreshness(cfg, "lockstep")
     assert lock.fresh(sp, 200, 1e9) and not lock.fresh(sp, 201, 0.0)
-    assert lock.due(150) and not lock.due(151)
+    assert lock.due_tick(150) == 150 and lock.due_tick(199) == 150
 
 
 # --- whole segments through the supervisor ------------------------------------------

@@ -53,10 +53,6 @@ class PolicyFreshness:
             return 0 <= k - sp.seq <= self.max_age_ticks
         return wall_now - sp.received_wall <= self.max_age_s
 
-    def due(self, k: int) -> bool:
-        """Lockstep: at this tick the loop must have the setpoint of this very tick."""
-        return k % self.decimation == 0
-
     def due_tick(self, k: int) -> int:
         """Lockstep: the policy tick whose setpoint drives tick k (the latest
         at or before it). Also a segment that starts between policy ticks
