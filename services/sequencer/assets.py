@@ -39,6 +39,7 @@ from typing import Callable
 
 import numpy as np
 
+from decompgrind.services.lcfa.collect import perturbation
 from decompgrind.shared.settings import REPO_ROOT
 
 from .runner import Cell, RunFailed
@@ -109,7 +110,6 @@ class Assets:
 
     # -- collection
     def _cell(self, out_dir: Path, services: list[str] | None = None) -> Cell:
-        from decompgrind.services.lcfa.collect import perturbation
         out_dir.mkdir(parents=True, exist_ok=True)
         return Cell(clock=self.clock, record=True, log_dir=self.log_dir, services=services,
                     overrides=self.overrides + perturbation(self.perturb) + [f'recorder.dir="{out_dir.resolve()}"',

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+import sys
 from typing import Any
 
 import numpy as np
@@ -65,7 +66,6 @@ def progress_printer(prefix: str, write=None):
     """A ``Cell.run(progress=...)`` callback: one line per phase the episode
     enters (cell time, update, phase, latest shape error), so a long episode
     shows where it is."""
-    import sys
     write = write or (lambda text: print(text, file=sys.stderr, flush=True))
     last: list = [None]
 
