@@ -55,7 +55,7 @@ DEFAULTS = {
     "move": {
         "speed_mm_s": 20.0,          # translation speed of the reference
         "accel_mm_s2": 200.0,        # its acceleration limit
-        "turn_rad_s": 0.5,           # orientation turn rate
+        "turn_rad_s": 1.0,           # orientation turn rate (simhw's arms turn at most 1 rad/s)
         "safe_x_mm": -40.0,          # X where no workpiece in any orientation touches the belt
         "tolerance_mm": 0.2,         # position tolerance at the end of a move
         "tolerance_rad": 0.01,       # orientation tolerance
