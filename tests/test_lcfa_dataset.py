@@ -65,16 +65,20 @@ def demonstration(seed: int, friction: float, duration_s: float = 6.0, height_mm
 
 def write_recording(path: Path, episodes: list[dict], leader: bool = True, gap_ticks: int = 5000,
                     start_seq: int = 0) -> Path:
-    """Episodes (dicts with follower, leader, id, workpiece, method) into one raw MCAP file."""
+    """Episodes (dicts with follower, leader, id, workpiece, method and,
+    optionally, ``modes``: the controller's mode per tick, written as
+    follower commands) into one raw MCAP file."""
     with open(path, "wb") as fh:
         w = Writer(fh)
         w.start(profile="", library="test_lcfa")
-        schemas = {name: w.register_schema(name, "", b"") for name in ("ArmState", "Episode")}
+        schemas = {name: w.register_schema(name, "", b"") for name in ("ArmState", "Episode", "ArmCommand")}
         topic = lambda rel: f"grind/{CELL}/{rel}"  # noqa: E731
         chans = {"follower": w.register_channel(topic("hw/follower/state"), "msgpack", schemas["ArmState"]),
                  "episode": w.register_channel(topic("seq/episode"), "msgpack", schemas["Episode"])}
         if leader:
             chans["leader"] = w.register_channel(topic("hw/leader/state"), "msgpack", schemas["ArmState"])
+        if any("modes" in ep for ep in episodes):
+            chans["command"] = w.register_channel(topic("hw/follower/command"), "msgpack", schemas["ArmCommand"])
         seq = start_seq
 
         def put(chan: str, t: float, msg: dict) -> None:
@@ -92,6 +96,9 @@ def write_recording(path: Path, episodes: list[dict], leader: bool = True, gap_t
                     z = ep[arm][k]
                     put(arm, t, {"t": t, "seq": seq, "x": list(z[0:2]), "dx": list(z[2:4]), "f": list(z[4:6]),
                                  "pose": [float(z[0]), 0.0, 0.0, 0.0, 0.0, 0.0]})
+                if "modes" in ep:
+                    put("command", t, {"t": t, "seq": seq, "u": [0.0, 0.0], "pose_target": [0.0] * 6,
+                                       "mode": ep["modes"][k]})
                 seq += 1
             put("episode", seq / RATE, {**marker, "state": "end", "t": seq / RATE})
             seq += gap_ticks   # the lockstep clock jumps while the next episode is prepared
@@ -158,6 +165,26 @@ def test_pairs_are_follower_window_to_next_leader_step(tmp_path):
     np.testing.assert_allclose(seq.inputs[3], demo["follower"][101:151].mean(0))
     np.testing.assert_allclose(seq.targets[3], demo["leader"][151:201].mean(0))
     assert np.isnan(seq.targets[-1]).all()            # the last step has no next leader step
+
+
+def test_only_demonstrated_ticks_are_targets(tmp_path):
+    """A continuous demonstration: the controller's moves between faces stay
+    in the inputs (the recurrent state sees them, as in service) but are not
+    targets; the person's stretches are."""
+    demo = demonstration(4, 0.5, duration_s=3.0)
+    modes = ["move"] * 1000 + ["demonstrate"] * 1000 + ["retract"] * 1000
+    rec = read_recording(write_recording(tmp_path / "r.mcap", [{**demo, "id": "a", "modes": modes}]))
+    (seq,) = episode_sequences(rec.episodes[0], 50, phase=0)
+    assert len(seq.inputs) == 60                       # every tick is still an input
+    has_target = np.isfinite(seq.targets).all(axis=1)
+    steps = np.arange(60) * 50                         # step t answers tick 50 t; its target is tick 50 (t + 1)
+    expected = (steps >= 1000) & (steps + 50 < 2000)
+    np.testing.assert_array_equal(has_target, expected)
+    np.testing.assert_allclose(seq.targets[25], demo["leader"][1251:1301].mean(0))
+    # without commands (an older recording) every tick is a target, as before
+    rec = read_recording(write_recording(tmp_path / "old.mcap", [{**demo, "id": "a"}]))
+    (seq,) = episode_sequences(rec.episodes[0], 50, phase=0)
+    assert np.isfinite(seq.targets).all(axis=1).sum() == 59
 
 
 def test_recording_without_leader_states_fails_clearly(tmp_path):

@@ -8,6 +8,13 @@ demonstrations (``method = "demonstrate"``) are used: in any other mode the
 leader is not the person. A file without them (the recorder's file between
 two episodes, a policy run) is skipped when other files have some.
 
+Within an episode, only the steps the controller ran in ``demonstrate``
+mode are targets (from ``hw/follower/command``'s ``mode``): the moves
+between faces of a continuous demonstration, the approach and the retract
+are the controller's, not the person's. They stay in the inputs, so the
+recurrent state sees the stream as the service does, but carry no loss. A
+recording without commands keeps every step as a target.
+
 Each episode's follower and leader streams go through the same
 :class:`~decompgrind.services.lcfa.stream.Decimator` the service uses, which
 gives policy-rate pairs (z_f at step t, z_l at step t+1) in sequences that
@@ -32,7 +39,7 @@ from .model import Normalization, sha256_file
 from .stream import arm_z, decimate
 
 DEMONSTRATION = "demonstrate"
-_TOPIC = re.compile(r"^grind/([A-Za-z0-9_-]{1,64})/(hw/follower/state|hw/leader/state|seq/episode)$")
+_TOPIC = re.compile(r"^grind/([A-Za-z0-9_-]{1,64})/(hw/follower/state|hw/leader/state|hw/follower/command|seq/episode)$")
 
 
 class DatasetError(ValueError):
@@ -53,6 +60,8 @@ class Episode:
     follower_z: np.ndarray        # (N, 6)
     leader_seq: np.ndarray
     leader_z: np.ndarray
+    # seqs whose command was in demonstrate mode; None: the recording has no commands
+    demonstrated: frozenset | None = None
 
     @property
     def duration_s(self) -> float:
@@ -142,7 +151,7 @@ def _read_rows(reader, cell: str | None, path: Path) -> dict:
         if not topics:
             raise NoDemonstration(f"{path}: no follower/leader state channels (grind/<cell>/hw/follower/state); "
                                "is this a raw DecompGrind recording?")
-    rows: dict = {"follower": [], "leader": [], "episode": [], "skipped": {}, "cell": cell}
+    rows: dict = {"follower": [], "leader": [], "episode": [], "commands": [], "skipped": {}, "cell": cell}
     for _schema, channel, message in reader.iter_messages(topics=topics, log_time_order=True):
         m = _TOPIC.match(channel.topic)
         if m is None:
@@ -157,14 +166,16 @@ def _read_rows(reader, cell: str | None, path: Path) -> dict:
         if channel.message_encoding != "msgpack":
             _count(rows["skipped"], f"{channel.topic}: encoding {channel.message_encoding!r}")
             continue
-        schema = "Episode" if rel == "seq/episode" else "ArmState"
+        schema = {"seq/episode": "Episode", "hw/follower/command": "ArmCommand"}.get(rel, "ArmState")
         try:
             msg = messages.validate(schema, codec.decode(message.data))
         except codec.BadMessage as exc:
             _count(rows["skipped"], f"{rel}: {exc}")
             continue
         if rel == "seq/episode":
-            rows["episode"].append((len(rows["follower"]), len(rows["leader"]), msg))
+            rows["episode"].append((len(rows["follower"]), len(rows["leader"]), len(rows["commands"]), msg))
+        elif rel == "hw/follower/command":
+            rows["commands"].append((msg["seq"], msg.get("mode") == DEMONSTRATION))
         else:
             rows["follower" if rel == "hw/follower/state" else "leader"].append((msg["seq"], arm_z(msg)))
     return rows
@@ -176,7 +187,7 @@ def _count(table: dict, reason: str) -> None:
 
 def _split_episodes(path: Path, rows: dict) -> Recording:
     cell = rows["cell"] or "<cell>"
-    starts = [msg for _f, _l, msg in rows["episode"] if msg["state"] == "start"]
+    starts = [msg for *_at, msg in rows["episode"] if msg["state"] == "start"]
     if not starts:
         raise NoDemonstration(f"{path}: no episodes (no seq/episode markers): not a demonstration recording")
     if not any(msg["method"] == DEMONSTRATION for msg in starts):
@@ -192,34 +203,37 @@ def _split_episodes(path: Path, rows: dict) -> Recording:
     l_seq = np.array([s for s, _ in rows["leader"]], dtype=np.int64)
     l_z = np.array([z for _, z in rows["leader"]])
     skipped = dict(rows["skipped"])
+    commands = rows["commands"]
     spans = []
     open_ep = None
-    for fi, li, msg in rows["episode"]:
+    for fi, li, ci, msg in rows["episode"]:
         if msg["state"] == "start":
             if open_ep is not None:
                 _count(skipped, "episode started again before it ended")
-            open_ep = (fi, li, msg)
-        elif open_ep is not None and open_ep[2]["id"] == msg["id"]:
-            f0, l0, start = open_ep
+            open_ep = (fi, li, ci, msg)
+        elif open_ep is not None and open_ep[3]["id"] == msg["id"]:
+            f0, l0, c0, start = open_ep
             open_ep = None
             if start["method"] != DEMONSTRATION:
                 _count(skipped, f"episodes of method {start['method']!r}")
                 continue
-            spans.append((start["id"], start["workpiece"], f0, fi, l0, li))
+            spans.append((start["id"], start["workpiece"], f0, fi, l0, li, c0, ci))
         else:
             _count(skipped, "episode end without its start")
     if open_ep is not None:   # cut short (a crash): keep what was recorded
-        f0, l0, start = open_ep
+        f0, l0, c0, start = open_ep
         if start["method"] == DEMONSTRATION:
-            spans.append((start["id"], start["workpiece"], f0, len(f_seq), l0, len(l_seq)))
+            spans.append((start["id"], start["workpiece"], f0, len(f_seq), l0, len(l_seq), c0, len(commands)))
     episodes = []
-    for ep_id, workpiece, f0, f1, l0, l1 in spans:
+    for ep_id, workpiece, f0, f1, l0, l1, c0, c1 in spans:
         if f1 - f0 == 0:
             _count(skipped, "empty episodes")
             continue
         if l1 - l0 == 0:
             raise DatasetError(f"{path}: episode {ep_id!r} has no leader states on grind/{cell}/hw/leader/state")
-        episodes.append(Episode(path, ep_id, workpiece, f_seq[f0:f1], f_z[f0:f1], l_seq[l0:l1], l_z[l0:l1]))
+        demonstrated = frozenset(seq for seq, demo in commands[c0:c1] if demo) if c1 > c0 else None
+        episodes.append(Episode(path, ep_id, workpiece, f_seq[f0:f1], f_z[f0:f1], l_seq[l0:l1], l_z[l0:l1],
+                                demonstrated))
     if not episodes:
         raise DatasetError(f"{path}: no demonstration episodes (method {DEMONSTRATION!r})"
                            + (f"; skipped: {skipped}" if skipped else ""))
@@ -228,7 +242,8 @@ def _split_episodes(path: Path, rows: dict) -> Recording:
 
 def episode_sequences(ep: Episode, decimation: int, phase: int) -> list[Sequence]:
     """Policy-rate sequences of one episode at one phase, split where the
-    decimator resets (so each starts from a zero recurrent state)."""
+    decimator resets (so each starts from a zero recurrent state). A step
+    whose own or whose target's tick was not demonstrated has no target."""
     follower = decimate(ep.follower_seq, ep.follower_z, decimation, phase)
     leader = {s.seq: s for s in decimate(ep.leader_seq, ep.leader_z, decimation, phase)}
     out: list[Sequence] = []
@@ -248,7 +263,10 @@ def episode_sequences(ep: Episode, decimation: int, phase: int) -> list[Sequence
         nxt = leader.get(step.seq + decimation)
         inputs.append(step.z)
         # a leader step that starts a new sequence averages across a gap: not a target
-        targets.append(nxt.z if nxt is not None and not nxt.fresh else missing)
+        ok = nxt is not None and not nxt.fresh
+        if ok and ep.demonstrated is not None:
+            ok = step.seq in ep.demonstrated and nxt.seq in ep.demonstrated
+        targets.append(nxt.z if ok else missing)
     close()
     return out
 
