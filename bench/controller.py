@@ -1,12 +1,13 @@
 """`decompgrind bench controller`: the 1 kHz loop's compute time and deadline
 misses, beside an empty paced loop measured in the same run.
 
-Both run on the wall clock against the simulated cell (router and simhw as
-their own processes, as deployed):
+Both run at the same time, on the wall clock, against the simulated cell
+(router and simhw as their own processes, as deployed), so a stall of the
+machine (a shared VM's neighbours, the cell's own processes) falls on both:
 
 1. empty: a child process runs ``shared.realtime.Pacer`` at the control
-   period with no work for ``--seconds``: the misses the machine causes by
-   itself.
+   period with no work for ``--seconds``, started with the segment: the
+   misses the machine causes by itself while the cell runs.
 2. controller: ``decompgrind run controller`` (wall clock) drives a
    demonstration segment on WP-T1 (the bilateral law with the simulated
    demonstrator, ctl/state at 1 kHz) for ``--seconds``; its once-a-second
@@ -72,7 +73,10 @@ def empty_loop_process(seconds: float, period: float, fifo: int) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def controller_run(cell: ProcessSet, session, seconds: float, period: float, fifo: int) -> dict:
+def controller_run(cell: ProcessSet, session, seconds: float, period: float, fifo: int,
+                   beside=None) -> dict:
+    """The controller's segment; ``beside()`` runs in a thread for the
+    segment's duration (the empty loop) and its result is returned too."""
     cmd = [str(BIN), "run", "controller", "--cell", CELL, "--clock", "wall",
            "--set", f'zenoh.connect=["{cell.endpoint}"]', "--set", f"controller.period_s={period}",
            "--set", f"controller.realtime.fifo_priority={fifo}"]
@@ -95,9 +99,15 @@ def controller_run(cell: ProcessSet, session, seconds: float, period: float, fif
                    "lead_mm": 20.0}
         worker = threading.Thread(target=lambda: reply.update(
             query(session, f"grind/{CELL}/ctl/segment", request, seconds + 60)), daemon=True)
+        side: dict = {}
+        side_thread = threading.Thread(target=lambda: side.update(beside()), daemon=True) if beside else None
         worker.start()
+        if side_thread is not None:
+            side_thread.start()
         time.sleep(seconds)
         worker.join(30)
+        if side_thread is not None:
+            side_thread.join(seconds + 90)
         with lock:
             got = [w for w in windows if w["cycles"] > 0]
     finally:
@@ -123,14 +133,22 @@ def controller_run(cell: ProcessSet, session, seconds: float, period: float, fif
                         "p99": max(w["lateness_us"]["p99"] for w in got),
                         "max": max(w["lateness_us"]["max"] for w in got)},
         "segment_reason": reply.get("reason"),
+        "beside": side,
     }
 
 
-def measure(seconds: float, period: float, fifo: int = 0) -> dict:
+def measure(seconds: float, period: float, fifo: int = 0, sequential: bool = False) -> dict:
     with ProcessSet(["simhw"], cell=CELL, clock="wall") as cell:
         with cell.session() as session:
-            empty = empty_loop_process(seconds, period, fifo)
-            ctl = controller_run(cell, session, seconds, period, fifo)
+            if sequential:      # the empty loop first, the controller after it
+                first = empty_loop_process(seconds, period, fifo)
+                ctl = controller_run(cell, session, seconds, period, fifo, beside=lambda: first)
+            else:
+                ctl = controller_run(cell, session, seconds, period, fifo,
+                                     beside=lambda: empty_loop_process(seconds, period, fifo))
+    empty = ctl.pop("beside")
+    if not empty:
+        raise RuntimeError("the empty loop beside the controller gave no result")
     floor_c, floor_e = 1.0 / ctl["cycles"], 1.0 / empty["cycles"]
     return {
         "period_s": period, "seconds": seconds, "fifo_priority": fifo,
@@ -139,7 +157,7 @@ def measure(seconds: float, period: float, fifo: int = 0) -> dict:
         "miss_ratio": max(ctl["miss_rate"], floor_c) / max(empty["miss_rate"], floor_e),
         "cycles": ctl["cycles"], "empty_cycles": empty["cycles"],
         "empty_lateness_us": empty["lateness_us"], "windows": ctl["windows"],
-        "segment_reason": ctl["segment_reason"],
+        "segment_reason": ctl["segment_reason"], "empty_loop": "sequential" if sequential else "concurrent",
         "goal": {"compute_p99_us": 150.0, "miss_ratio": 1.5},
     }
 
@@ -150,12 +168,14 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--seconds", type=float, default=10.0, help="length of each of the two runs")
     parser.add_argument("--period", type=float, default=0.001, help="control period (s)")
     parser.add_argument("--fifo", type=int, default=0, help="SCHED_FIFO priority for both loops (0: off)")
+    parser.add_argument("--sequential", action="store_true",
+                        help="run the empty loop before the controller instead of beside it")
     parser.add_argument("--empty-loop", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.empty_loop:
         print(json.dumps(empty_loop(args.seconds, args.period, args.fifo)))
         return 0
-    r = measure(args.seconds, args.period, args.fifo)
+    r = measure(args.seconds, args.period, args.fifo, args.sequential)
     if args.json:
         print(json.dumps(r))
         return 0
@@ -166,7 +186,7 @@ def main(argv: list[str]) -> int:
     print(f"  CPU of it:    p50 {u['p50']:.0f} us  p99 {u['p99']:.0f} us  max {u['max']:.0f} us   (the same, minus preemption)")
     print(f"  wake-up late: p50 {l['p50']:.0f} us  p99 {l['p99']:.0f} us  max {l['max']:.0f} us")
     print(f"  misses:       {r['miss_rate'] * 100:.2f} % of {r['cycles']} cycles")
-    print(f"  empty loop:   {r['empty_miss_rate'] * 100:.2f} % of {r['empty_cycles']} cycles, "
+    print(f"  empty loop ({r['empty_loop']}): {r['empty_miss_rate'] * 100:.2f} % of {r['empty_cycles']} cycles, "
           f"wake-up late p99 {e['p99']:.0f} us")
     print(f"  miss ratio:   {r['miss_ratio']:.2f}   (goal <= 1.5)")
     return 0

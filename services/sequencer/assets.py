@@ -72,6 +72,14 @@ SOURCES: dict[str, list[tuple[str, str]]] = {
     "wp-e-all": [(w, "continuous") for w in WP_E],
     "wp-e1-gcsp": [("WP-E1", "gcsp")],
 }
+# Training arguments of one set on top of the experiment's: a continuous
+# demonstration is ~300 s (4x the whole WP-T set, three quarters of it the
+# controller's moves, which are inputs but not targets); one decimation
+# phase keeps a BCIL training on 2 CPU cores within about half an hour.
+SET_TRAINING: dict[str, list[str]] = {
+    "wp-e1": ["--phases", "1"],
+    "wp-e-all": ["--phases", "1"],
+}
 
 
 def demo_speed_from_states(follower_z: np.ndarray, contact_n: float = CONTACT_N) -> tuple[float, float]:
@@ -204,7 +212,8 @@ class Assets:
         files = []
         for workpiece, kind in SOURCES[training_set]:
             files += self.recordings(workpiece, kind)
-        cmd = [str(BIN), "train", "--out", str(path), "--json", "--quiet", *self.train_args]
+        cmd = [str(BIN), "train", "--out", str(path), "--json", "--quiet", *self.train_args,
+               *SET_TRAINING.get(training_set, [])]
         for f in files:
             cmd += ["--recordings", str(f)]
         self.log(f"[train {training_set}] {' '.join(cmd[1:])}")
