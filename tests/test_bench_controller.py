@@ -1,0 +1,31 @@
+"""`decompgrind bench controller --json` prints one object with the fields
+issue 4 names, from a real controller and a real empty loop run at the same
+time (the figures themselves belong in docs/benchmarks.md, not in asserts)."""
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+BIN = Path(sys.executable).with_name("decompgrind")
+
+
+def test_bench_controller_json_has_the_documented_fields():
+    proc = subprocess.run([str(BIN), "bench", "controller", "--json", "--seconds", "3"],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    for key in ("compute_us", "cpu_us", "lateness_us"):
+        c = out[key]
+        assert 0 < c["p50"] <= c["p99"] <= c["max"], (key, c)
+    for key in ("miss_rate", "empty_miss_rate", "miss_ratio"):
+        assert math.isfinite(out[key]) and out[key] >= 0, key
+    # both loops ran for the segment's length at about 1 kHz: a loop that did
+    # not run (or ran after the other) would have no or few cycles
+    assert out["cycles"] > 1500 and out["empty_cycles"] > 1500, out
+    assert out["empty_loop"] == "concurrent"
+    assert out["segment_reason"] is not None
+    floor_c, floor_e = 1 / out["cycles"], 1 / out["empty_cycles"]
+    assert out["miss_ratio"] == max(out["miss_rate"], floor_c) / max(out["empty_miss_rate"], floor_e)
