@@ -302,6 +302,15 @@ def tables_for(study: Study, runs: list[dict], out: Path, targets: dict[str, flo
         if targets:
             lines += ["", "Target shape error (mm^2, e_f + 0.2 (e_0 - e_f) from RQ1's Proposed): " + ", ".join(
                 f"{w} {targets[w]:.3f}" for w in study.workpieces if w in targets)]
+    if study.protocol == "loop":
+        lines += ["", "Where the time goes (s, mean over the seeds): observation / planning / grinding "
+                  "(the segments' durations); the rest is the moves to and from the belt.", "", header, rule]
+        for m in cells:
+            rs = [r for r in runs if r["method"] == m]
+            lines.append(f"| {LABELS.get(m, m)} | " + " | ".join(
+                " / ".join(f"{mean_std([r.get(k) for r in rs if r['workpiece'] == w])[0]:.1f}"
+                           for k in ("observation_time_s", "planning_time_s", "grinding_time_s"))
+                if w in cells[m] else "" for w in study.workpieces) + " |")
     lines += ["", "Ends per cell (seeds 0..): " + "; ".join(
         f"{LABELS.get(m, m)}/{w}: {', '.join(c['ends'])}" for m, row in cells.items() for w, c in row.items())]
     for m, row in cells.items():
