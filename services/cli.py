@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
 
 # verb -> (module, function, one-line help). The function takes argv (list of str)
@@ -84,7 +85,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"decompgrind: unknown verb {verb!r}; try decompgrind --help", file=sys.stderr)
         return 2
     module, func, _ = VERBS[verb]
+    if verb != "run":
+        # SIGTERM (systemd, kill) ends a verb like Ctrl-C does: the cells it
+        # started are stopped on the way out (`run` handles its own signals)
+        signal.signal(signal.SIGTERM, _exit_on_sigterm)
     return getattr(importlib.import_module(module), func)(rest) or 0
+
+
+def _exit_on_sigterm(signum, _frame) -> None:
+    raise SystemExit(128 + signum)
 
 
 if __name__ == "__main__":

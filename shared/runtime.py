@@ -35,6 +35,8 @@ import zenoh
 from . import codec, graph, keys, messages, settings as settings_mod
 from .codec import BadMessage
 
+# set by services/launcher/procset.py for the services it starts
+LAUNCHER_PID_ENV = "DECOMPGRIND_LAUNCHER_PID"
 log = logging.getLogger("decompgrind")
 
 QOS = {
@@ -402,6 +404,31 @@ class Node:
         signal.signal(signal.SIGTERM, handler)
         signal.signal(signal.SIGINT, handler)
 
+    def stop_with_launcher(self, poll_s: float = 0.5) -> None:
+        """Started by a launcher (``decompgrind up``, a CLI verb's cell), stop
+        like on SIGTERM once it is gone: its pid is in the environment, and a
+        dead parent's children are handed to another (init or a subreaper).
+        A service started by systemd or by hand has no such variable."""
+        try:
+            launcher = int(os.environ.get(LAUNCHER_PID_ENV, ""))
+        except ValueError:
+            return
+        if os.getppid() != launcher:
+            try:
+                os.kill(launcher, 0)
+                return  # alive but not our parent: the variable was inherited by a process it did not start
+            except ProcessLookupError:
+                pass    # it died while we were starting: the watch below stops at once
+            except PermissionError:
+                return
+
+        def watch() -> None:
+            while not self.stopping.wait(poll_s):
+                if os.getppid() != launcher:
+                    log.warning("launcher (pid %d) is gone: stopping", launcher)
+                    self.stopping.set()
+        threading.Thread(target=watch, daemon=True, name="launcher-watch").start()
+
     def wait(self) -> None:
         while not self.stopping.wait(0.2):
             pass
@@ -444,6 +471,7 @@ def run_service(service: str, cfg: dict[str, Any]) -> int:
         prepare(cfg)
     node = Node(service, cfg)
     node.install_signal_handlers()
+    node.stop_with_launcher()
     try:
         node.open()
         module.run(node)

@@ -89,6 +89,23 @@ def test_up_sim_runs_every_service_at_1khz_and_stops_cleanly(up_set):
     assert not _pids_with(endpoint), "orphans left behind"
 
 
+def test_services_stop_when_their_launcher_is_killed(up_set):
+    """kill -9 of the launcher leaves it no chance to stop its children:
+    each service sees its parent gone and stops by itself (no orphans that
+    would keep a cell, its ports and its CPU)."""
+    endpoint, proc, tmp = up_set
+    with open_when_up(endpoint) as s:
+        wait_alive(s, "cell0", "simhw", timeout=60)
+    children = _pids_with(endpoint)
+    assert children
+    proc.kill()
+    proc.wait(10)
+    deadline = time.monotonic() + 20
+    while _pids_with(endpoint) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not _pids_with(endpoint), "orphans left behind: " + (tmp / "up.log").read_text()[-2000:]
+
+
 def test_up_restarts_a_crashed_service(up_set):
     endpoint, proc, tmp = up_set
     with open_when_up(endpoint) as s:

@@ -11,7 +11,9 @@ its own process group, connected to the set's router. A service that exits
 unexpectedly is restarted with exponential back-off (like systemd's
 Restart=on-failure), up to `max_restarts` within `restart_window_s`. Stopping
 sends SIGTERM to every group, waits, then SIGKILLs what is left, so no orphan
-survives.
+survives. Each child is also told the launcher's pid (runtime.LAUNCHER_PID_ENV) and
+stops by itself when its parent is gone, so a launcher killed without the
+chance to stop them (SIGKILL, a crash) leaves no orphan either.
 """
 from __future__ import annotations
 
@@ -29,6 +31,7 @@ from pathlib import Path
 import zenoh
 
 from decompgrind.shared import graph, keys
+from decompgrind.shared.runtime import LAUNCHER_PID_ENV
 from decompgrind.shared.settings import REPO_ROOT
 
 log = logging.getLogger("decompgrind.launcher")
@@ -79,7 +82,7 @@ class ProcessSet:
         self.config_file, self.overrides = config_file, list(overrides or [])
         self.log_dir = Path(log_dir) if log_dir else None
         self.restart, self.max_restarts, self.restart_window_s = restart, max_restarts, restart_window_s
-        self.env = {**os.environ, **(env or {})}
+        self.env = {**os.environ, **(env or {}), LAUNCHER_PID_ENV: str(os.getpid())}
         self.quiet = quiet
         self.children: dict[str, Child] = {}
         self.events: list[tuple[float, str, str]] = []   # (time, service, what)
