@@ -167,13 +167,14 @@ def test_pairs_are_follower_window_to_next_leader_step(tmp_path):
     assert np.isnan(seq.targets[-1]).all()            # the last step has no next leader step
 
 
-def test_only_demonstrated_ticks_are_targets(tmp_path):
+def test_demonstrated_only_keeps_targets_where_the_controller_demonstrated(tmp_path):
     """A continuous demonstration: the controller's moves between faces stay
     in the inputs (the recurrent state sees them, as in service) but are not
     targets; the person's stretches are."""
     demo = demonstration(4, 0.5, duration_s=3.0)
     modes = ["move"] * 1000 + ["demonstrate"] * 1000 + ["retract"] * 1000
-    rec = read_recording(write_recording(tmp_path / "r.mcap", [{**demo, "id": "a", "modes": modes}]))
+    path = write_recording(tmp_path / "r.mcap", [{**demo, "id": "a", "modes": modes}])
+    rec = read_recording(path, demonstrated_only=True)
     (seq,) = episode_sequences(rec.episodes[0], 50, phase=0)
     assert len(seq.inputs) == 60                       # every tick is still an input
     has_target = np.isfinite(seq.targets).all(axis=1)
@@ -181,10 +182,11 @@ def test_only_demonstrated_ticks_are_targets(tmp_path):
     expected = (steps >= 1000) & (steps + 50 < 2000)
     np.testing.assert_array_equal(has_target, expected)
     np.testing.assert_allclose(seq.targets[25], demo["leader"][1251:1301].mean(0))
-    # without commands (an older recording) every tick is a target, as before
-    rec = read_recording(write_recording(tmp_path / "old.mcap", [{**demo, "id": "a"}]))
-    (seq,) = episode_sequences(rec.episodes[0], 50, phase=0)
-    assert np.isfinite(seq.targets).all(axis=1).sum() == 59
+    # by default, or without commands (an older recording), every tick is a target
+    for rec in (read_recording(path), read_recording(write_recording(tmp_path / "old.mcap", [{**demo, "id": "a"}]),
+                                                     demonstrated_only=True)):
+        (seq,) = episode_sequences(rec.episodes[0], 50, phase=0)
+        assert np.isfinite(seq.targets).all(axis=1).sum() == 59
 
 
 def test_recording_without_leader_states_fails_clearly(tmp_path):

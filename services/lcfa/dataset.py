@@ -8,12 +8,12 @@ demonstrations (``method = "demonstrate"``) are used: in any other mode the
 leader is not the person. A file without them (the recorder's file between
 two episodes, a policy run) is skipped when other files have some.
 
-Within an episode, only the steps the controller ran in ``demonstrate``
-mode are targets (from ``hw/follower/command``'s ``mode``): the moves
-between faces of a continuous demonstration, the approach and the retract
-are the controller's, not the person's. They stay in the inputs, so the
-recurrent state sees the stream as the service does, but carry no loss. A
-recording without commands keeps every step as a target.
+With ``demonstrated_only``, only the steps the controller ran in
+``demonstrate`` mode are targets (from ``hw/follower/command``'s ``mode``):
+the moves between faces of a continuous demonstration, the approach and the
+retract are the controller's, not the person's. They stay in the inputs, so
+the recurrent state sees the stream as the service does, but carry no loss.
+A recording without commands keeps every step as a target.
 
 Each episode's follower and leader streams go through the same
 :class:`~decompgrind.services.lcfa.stream.Decimator` the service uses, which
@@ -121,7 +121,7 @@ def expand(patterns: list[str]) -> list[Path]:
     return sorted(found)
 
 
-def read_recording(path: str | Path, cell: str | None = None) -> Recording:
+def read_recording(path: str | Path, cell: str | None = None, demonstrated_only: bool = False) -> Recording:
     """The demonstration episodes of one MCAP file."""
     path = Path(path)
     try:
@@ -136,6 +136,8 @@ def read_recording(path: str | Path, cell: str | None = None) -> Recording:
             raise
         except Exception as exc:  # the mcap reader raises many types on a damaged file
             raise DatasetError(f"{path}: not a readable MCAP recording: {type(exc).__name__}: {exc}") from None
+    if not demonstrated_only:
+        rows["commands"] = []
     return _split_episodes(path, rows)
 
 
@@ -231,7 +233,7 @@ def _split_episodes(path: Path, rows: dict) -> Recording:
             continue
         if l1 - l0 == 0:
             raise DatasetError(f"{path}: episode {ep_id!r} has no leader states on grind/{cell}/hw/leader/state")
-        demonstrated = frozenset(seq for seq, demo in commands[c0:c1] if demo) if c1 > c0 else None
+        demonstrated = frozenset(seq for seq, demo in commands[c0:c1] if demo) if commands and c1 > c0 else None
         episodes.append(Episode(path, ep_id, workpiece, f_seq[f0:f1], f_z[f0:f1], l_seq[l0:l1], l_z[l0:l1],
                                 demonstrated))
     if not episodes:
@@ -272,11 +274,12 @@ def episode_sequences(ep: Episode, decimation: int, phase: int) -> list[Sequence
 
 
 def build_dataset(paths: list[Path], decimation: int = 50, phases: int = 1, val_fraction: float = 0.2,
-                  seed: int = 0, residual: bool = True, cell: str | None = None) -> Dataset:
+                  seed: int = 0, residual: bool = True, cell: str | None = None,
+                  demonstrated_only: bool = False) -> Dataset:
     recordings, not_demonstrations = [], []
     for p in paths:
         try:
-            recordings.append(read_recording(p, cell))
+            recordings.append(read_recording(p, cell, demonstrated_only))
         except NoDemonstration as exc:
             not_demonstrations.append(str(exc))
     if not recordings:

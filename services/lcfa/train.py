@@ -249,6 +249,8 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--threads", type=int, help="torch threads (0: torch's default)")
     parser.add_argument("--shift-mm", type=float, help="random normal-position offset per training sequence")
     parser.add_argument("--input-noise", type=float, help="input noise in units of each input's spread")
+    parser.add_argument("--demonstrated-only", action="store_true",
+                        help="targets only where the controller was in demonstrate mode (moves stay inputs)")
     parser.add_argument("--no-residual", action="store_true",
                         help="predict x_l and dx_l directly, not as the follower's plus a gap (see docs/lcfa.md)")
     parser.add_argument("--json", action="store_true", help="print the result as one JSON object")
@@ -281,7 +283,7 @@ def main(argv: list[str]) -> int:
         paths = expand(args.recordings)
         ds = build_dataset(paths, decimation=lc["decimation"], phases=pick(args.phases, tc["phases"]),
                            val_fraction=tc["val_fraction"], seed=tcfg.seed, residual=arch.residual,
-                           cell=args.cell)
+                           cell=args.cell, demonstrated_only=args.demonstrated_only)
     except (DatasetError, ValueError) as exc:
         print(f"decompgrind train: {exc}", file=sys.stderr)
         return 2

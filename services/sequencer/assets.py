@@ -72,13 +72,18 @@ SOURCES: dict[str, list[tuple[str, str]]] = {
     "wp-e-all": [(w, "continuous") for w in WP_E],
     "wp-e1-gcsp": [("WP-E1", "gcsp")],
 }
-# Training arguments of one set on top of the experiment's: a continuous
-# demonstration is ~300 s (4x the whole WP-T set, three quarters of it the
-# controller's moves, which are inputs but not targets); one decimation
-# phase keeps a BCIL training on 2 CPU cores within about half an hour.
+# Training arguments of one set on top of the experiment's. A continuous
+# demonstration is ~300 s, three quarters of it the controller's moves
+# between faces: they are inputs but not targets (--demonstrated-only;
+# trained on them, the BCIL policy imitated the moves and never made
+# contact), and one decimation phase keeps a BCIL training on 2 CPU cores
+# within about half an hour. The single-plane sets keep every tick: with
+# --demonstrated-only the WP-T policy stopped 0.05 mm short of WP-S1's
+# plane (docs/lcfa.md).
 SET_TRAINING: dict[str, list[str]] = {
-    "wp-e1": ["--phases", "1"],
-    "wp-e-all": ["--phases", "1"],
+    "wp-e1": ["--phases", "1", "--demonstrated-only"],
+    "wp-e-all": ["--phases", "1", "--demonstrated-only"],
+    "wp-e1-gcsp": ["--demonstrated-only"],
 }
 
 
