@@ -23,7 +23,8 @@ per cycle; ``miss_ratio`` = controller / empty, each rate floored at one
 miss per run so that the ratio is defined when a loop had none.
 Goal: compute p99 <= 150 us, miss_ratio <= 1.5. ``--fifo P`` runs both
 loops under SCHED_FIFO priority P (root or CAP_SYS_NICE; both processes
-get the same).
+get the same; the controller's loop thread, and so the empty loop, run at
+P + 1, above the controller's Zenoh threads).
 """
 from __future__ import annotations
 
@@ -137,15 +138,23 @@ def controller_run(cell: ProcessSet, session, seconds: float, period: float, fif
     }
 
 
+def realtime_loop_priority(fifo: int) -> int:
+    from decompgrind.services.controller.settings import DEFAULTS
+    return fifo + 1 if fifo and DEFAULTS["realtime"]["loop_above_zenoh"] else fifo
+
+
 def measure(seconds: float, period: float, fifo: int = 0, sequential: bool = False) -> dict:
     with ProcessSet(["simhw"], cell=CELL, clock="wall") as cell:
         with cell.session() as session:
+            # the controller's loop thread runs one step above its Zenoh threads
+            # (controller.realtime.loop_above_zenoh): the empty loop gets the same
+            loop_fifo = realtime_loop_priority(fifo)
             if sequential:      # the empty loop first, the controller after it
-                first = empty_loop_process(seconds, period, fifo)
+                first = empty_loop_process(seconds, period, loop_fifo)
                 ctl = controller_run(cell, session, seconds, period, fifo, beside=lambda: first)
             else:
                 ctl = controller_run(cell, session, seconds, period, fifo,
-                                     beside=lambda: empty_loop_process(seconds, period, fifo))
+                                     beside=lambda: empty_loop_process(seconds, period, loop_fifo))
     empty = ctl.pop("beside")
     if not empty:
         raise RuntimeError("the empty loop beside the controller gave no result")

@@ -43,6 +43,22 @@ def prepare(fifo_priority: int = 0, cpus: list[int] | None = None, lock_memory: 
     return got
 
 
+def raise_this_thread(fifo_priority: int, by: int = 1) -> int:
+    """Put the calling thread one step above the process's other SCHED_FIFO
+    threads (Zenoh's, which inherited ``fifo_priority`` at zenoh.open): a
+    busy receive thread then waits for the control loop, not the loop for
+    it. Returns the priority set, 0 when realtime is off or refused."""
+    if fifo_priority <= 0:
+        return 0
+    prio = min(fifo_priority + by, os.sched_get_priority_max(os.SCHED_FIFO))
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))  # 0: the calling thread
+    except (OSError, PermissionError) as exc:
+        log.warning("SCHED_FIFO %d for the loop thread refused: %s", prio, exc)
+        return 0
+    return prio
+
+
 def freeze_gc() -> None:
     """Move everything allocated so far out of the collector's way, and stop
     automatic collection: the loop allocates little, and a gen-2 pass in the

@@ -369,6 +369,8 @@ class Controller:
         self.node.announce()
         with QueuedLogging():
             realtime.freeze_gc()
+            if not self.lockstep and self.cfg["realtime"]["loop_above_zenoh"]:
+                realtime.raise_this_thread(self.cfg["realtime"]["fifo_priority"])
             try:
                 self.loop_lockstep() if self.lockstep else self.loop_wall()
             finally:

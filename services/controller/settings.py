@@ -117,5 +117,7 @@ DEFAULTS = {
         "stop_decel_m_s2": 10.0,
         "zero_ft_at_start": True,
     },
-    "realtime": {"fifo_priority": 0, "cpus": [], "mlockall": False},
+    # loop_above_zenoh: with fifo_priority P the loop thread runs at P + 1, above
+    # the Zenoh threads that inherited P (they then wait for the loop, not it for them)
+    "realtime": {"fifo_priority": 0, "cpus": [], "mlockall": False, "loop_above_zenoh": True},
 }
