@@ -37,6 +37,16 @@ def test_single_protocol_force_limit_has_no_time():
     assert math.isnan(c["time_mean"]) and c["in_limit_pct"] == 0.0
 
 
+def test_target_study_run_that_never_reached_the_target_has_no_time():
+    reached = [{**run("demo-speed-2", "WP-E1", s, 350.0, 0.9), "end": "target_error"} for s in range(2)]
+    c = cell_figures(reached, "loop", needs_target=True)
+    assert c["time_mean"] == pytest.approx(350.0)
+    guard = {**run("demo-speed-1", "WP-E1", 2, 999.7, 7.5, stops=10, segments=10), "end": "max_updates"}
+    c = cell_figures(reached + [guard], "loop", needs_target=True)
+    assert math.isnan(c["time_mean"]) and c["ends"] == ["target_error", "target_error", "max_updates"]
+    assert cell_figures([guard], "loop")["time_mean"] == pytest.approx(999.7)   # RQ1: its own ending
+
+
 def test_rq3_target_is_a_fifth_of_the_way_back_from_the_final_error():
     rs = [run("proposed", "WP-E1", s, 180.0, error=e, initial=21.0) for s, e in enumerate((0.9, 1.0, 1.1))]
     assert rq3_target(rs) == pytest.approx(1.0 + 0.2 * (21.0 - 1.0))

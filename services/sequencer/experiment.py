@@ -112,13 +112,17 @@ def rq3_target(rq1_proposed: list[dict]) -> float:
     return ef + RQ3_FRACTION * (e0 - ef)
 
 
-def cell_figures(runs: list[dict], protocol: str) -> dict:
+def cell_figures(runs: list[dict], protocol: str, needs_target: bool = False) -> dict:
     """Mean +- std of one (method, workpiece) cell of a table. In the single
     protocol (RQ2) a run stopped by the force limit has no time ('-' in
-    the paper); the cell shows '-' when any repetition was stopped."""
+    the paper); the cell shows '-' when any repetition was stopped. A study
+    that ends at a target error (RQ3, RQ4) has no time for a run that did
+    not reach it (the episode's guard ended it first): '-' as well."""
     stopped = [r for r in runs if r["force_limit_stops"] > 0]
     times = [r["execution_time_s"] for r in runs]
     if protocol == "single" and stopped:
+        times = []
+    if needs_target and any(r["end"] != "target_error" for r in runs):
         times = []
     t_m, t_s = mean_std(times)
     e_m, e_s = mean_std([r.get("final_error") for r in runs])
@@ -266,7 +270,7 @@ def tables_for(study: Study, runs: list[dict], out: Path, targets: dict[str, flo
         for w in study.workpieces:
             rs = [r for r in runs if r["method"] == m and r["workpiece"] == w]
             if rs:
-                cells.setdefault(m, {})[w] = cell_figures(rs, study.protocol)
+                cells.setdefault(m, {})[w] = cell_figures(rs, study.protocol, study.needs_target)
     paper = PAPER.get(study.name, {})
     name = {"rq1": "rq1_final_error", "rq2": "table_simple_grinding", "rq3": "table_all_execution_time",
             "rq4": "table_com_demo"}[study.name]
@@ -286,7 +290,9 @@ def tables_for(study: Study, runs: list[dict], out: Path, targets: dict[str, flo
             f"{w} {cells['proposed'][w]['initial_error']:.3f}" for w in study.workpieces
             if 'proposed' in cells and w in cells['proposed'])]
     else:
-        lines += ["Execution time (s, mean +- std; '-': stopped by the force limit) ; in-limit force ratio "
+        dash = ("the target error not reached (ends below)" if study.needs_target
+                else "stopped by the force limit")
+        lines += [f"Execution time (s, mean +- std; '-': {dash}) ; in-limit force ratio "
                   "(% of segments). Paper values in brackets.", "", header, rule]
         for m, row in cells.items():
             entries = []
