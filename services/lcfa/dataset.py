@@ -131,22 +131,22 @@ def read_recording(path: str | Path, cell: str | None = None, demonstrated_only:
     with fh:
         try:
             reader = make_reader(fh)
-            rows = _read_rows(reader, cell, path)
+            rows = _read_rows(reader, cell, path, demonstrated_only)
         except DatasetError:
             raise
         except Exception as exc:  # the mcap reader raises many types on a damaged file
             raise DatasetError(f"{path}: not a readable MCAP recording: {type(exc).__name__}: {exc}") from None
-    if not demonstrated_only:
-        rows["commands"] = []
     return _split_episodes(path, rows)
 
 
-def _read_rows(reader, cell: str | None, path: Path) -> dict:
-    """Decode the three raw channels; bad payloads are counted, not fatal."""
+def _read_rows(reader, cell: str | None, path: Path, with_commands: bool) -> dict:
+    """Decode the raw channels (the follower's commands only when asked);
+    bad payloads are counted, not fatal."""
     summary = reader.get_summary()
     topics = None
     if summary is not None:
-        topics = [ch.topic for ch in summary.channels.values() if _TOPIC.match(ch.topic)]
+        topics = [ch.topic for ch in summary.channels.values() if _TOPIC.match(ch.topic)
+                  and (with_commands or not ch.topic.endswith("/hw/follower/command"))]
         cells = sorted({_TOPIC.match(t).group(1) for t in topics})
         if cell is None and len(cells) > 1:
             raise DatasetError(f"{path}: holds cells {', '.join(cells)}; say which one (--cell)")
@@ -159,6 +159,8 @@ def _read_rows(reader, cell: str | None, path: Path) -> dict:
         if m is None:
             continue
         this_cell, rel = m.group(1), m.group(2)
+        if rel == "hw/follower/command" and not with_commands:
+            continue
         if rows["cell"] is None:
             rows["cell"] = this_cell
         elif this_cell != rows["cell"]:
