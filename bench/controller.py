@@ -134,7 +134,7 @@ def controller_run(cell: ProcessSet, session, seconds: float, period: float, fif
                         "p99": max(w["lateness_us"]["p99"] for w in got),
                         "max": max(w["lateness_us"]["max"] for w in got)},
         "segment_reason": reply.get("reason"),
-        "beside": side,
+        **({"beside": side} if beside else {}),
     }
 
 
@@ -150,12 +150,12 @@ def measure(seconds: float, period: float, fifo: int = 0, sequential: bool = Fal
             # (controller.realtime.loop_above_zenoh): the empty loop gets the same
             loop_fifo = realtime_loop_priority(fifo)
             if sequential:      # the empty loop first, the controller after it
-                first = empty_loop_process(seconds, period, loop_fifo)
-                ctl = controller_run(cell, session, seconds, period, fifo, beside=lambda: first)
+                empty = empty_loop_process(seconds, period, loop_fifo)
+                ctl = controller_run(cell, session, seconds, period, fifo)
             else:
                 ctl = controller_run(cell, session, seconds, period, fifo,
                                      beside=lambda: empty_loop_process(seconds, period, loop_fifo))
-    empty = ctl.pop("beside")
+                empty = ctl.pop("beside")
     if not empty:
         raise RuntimeError("the empty loop beside the controller gave no result")
     floor_c, floor_e = 1.0 / ctl["cycles"], 1.0 / empty["cycles"]
