@@ -88,3 +88,40 @@ def test_figures_are_written(tmp_path):
     made = figures.for_study(STUDIES["rq2"], [run("proposed", "WP-S1", 0, 5.0, protocol="single")], tmp_path,
                              runs_dir)
     assert [p.name for p in made] == ["fig_force.png"]
+
+
+def target_run(end, errors):
+    return {"end": end, "curve": [[60.0 * i, e] for i, e in enumerate(errors)]}
+
+
+def test_a_run_that_reached_its_target_answers_a_new_target_only_if_it_stops_at_the_same_observation():
+    from decompgrind.services.sequencer.experiment import answers_target
+    r = target_run("target_error", [21.9, 8.0, 1.2])     # made for a target in [1.2, 8.0)
+    assert answers_target(r, 4.6) and answers_target(r, 1.2) and answers_target(r, 7.9)
+    assert not answers_target(r, 8.0)    # would have stopped one observation earlier
+    assert not answers_target(r, 1.0)    # would have gone on grinding
+    assert not answers_target(r, 30.0)   # the first observation is never checked, the second would have stopped it
+
+
+def test_a_run_that_never_reached_its_target_answers_only_a_target_it_would_not_reach_either():
+    from decompgrind.services.sequencer.experiment import answers_target
+    r = target_run("max_updates", [21.9, 19.7, 17.6, 15.3])
+    assert answers_target(r, 4.6) and answers_target(r, 15.2)
+    assert not answers_target(r, 15.3)
+
+
+def test_stored_runs_made_for_another_target_are_rerun_or_relabelled(tmp_path):
+    import json
+    from decompgrind.services.sequencer.experiment import Experiment
+    exp = Experiment(out=tmp_path, assets=None, say=lambda _t: None)
+    d = exp.runs_dir("rq3")
+    d.mkdir(parents=True)
+    (d / "proposed__WP-E1__s0.json").write_text(json.dumps(
+        {**target_run("target_error", [21.9, 8.0, 1.2]), "target_error": 4.5}))
+    assert exp.is_done("rq3", "proposed", "WP-E1", 0, {"WP-E1": 4.5})
+    assert not exp.is_done("rq3", "proposed", "WP-E1", 0, {"WP-E1": 1.0})
+    assert not exp.is_done("rq3", "proposed", "WP-E1", 1, {"WP-E1": 4.5})    # never run
+    assert exp.is_done("rq3", "proposed", "WP-E1", 0, {"WP-E1": 4.7})
+    stored = json.loads((d / "proposed__WP-E1__s0.json").read_text())
+    assert stored["target_error"] == 4.7 and stored["made_for_target_error"] == 4.5
+    assert exp.is_done("rq1", "proposed", "WP-E1", 0, None) is False

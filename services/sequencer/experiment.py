@@ -18,7 +18,9 @@ Every episode runs over Zenoh on a lockstep process set (one per policy:
 the lcfa service serves one checkpoint); repetition i uses seed i. Each
 run's result is kept as JSON under results/runs/<rq>/ and reused when the
 command is run again (--fresh starts over), so an interrupted experiment
-resumes where it stopped.
+resumes where it stopped. An RQ3/RQ4 run keeps the target error it was made
+for; when RQ1 gains seeds the targets move, and a stored run is kept only
+if its error curve shows it would have ended at the same observation.
 """
 from __future__ import annotations
 
@@ -112,6 +114,21 @@ def rq3_target(rq1_proposed: list[dict]) -> float:
     return ef + RQ3_FRACTION * (e0 - ef)
 
 
+def answers_target(run: dict, target: float) -> bool:
+    """Whether a stored run is the episode a run with this target error
+    would be. The target only decides when the loop stops: after each
+    observation but the first, the episode ends once the error is at or
+    below it. So a run is still valid when, under the new target, it would
+    have stopped at the same observation: its last error (if it ended at
+    the target) is the first one at or below the new target, or (if
+    something else ended it) none is. Same seed, same episode up to there."""
+    errors = [e for _t, e in run.get("curve", [])][1:]
+    first = next((i for i, e in enumerate(errors) if e <= target), None)
+    if run.get("end") == "target_error":
+        return first is not None and first == len(errors) - 1
+    return first is None
+
+
 def cell_figures(runs: list[dict], protocol: str, needs_target: bool = False) -> dict:
     """Mean +- std of one (method, workpiece) cell of a table. In the single
     protocol (RQ2) a run stopped by the force limit has no time ('-' in
@@ -177,8 +194,30 @@ class Experiment:
         return {w: rq3_target([r for r in have if r["workpiece"] == w]) for w in WP_E
                 if any(r["workpiece"] == w for r in have)}
 
+    def is_done(self, rq: str, method: str, workpiece: str, seed: int, targets: dict[str, float] | None) -> bool:
+        """A stored run counts unless it was made for another target error
+        (RQ3's targets move when RQ1 gains seeds) and its curve does not
+        show that it ends the same way under the new one."""
+        path = self.run_file(rq, method, workpiece, seed)
+        if not path.exists():
+            return False
+        if targets is None:
+            return True
+        run = json.loads(path.read_text())
+        target = targets[workpiece]
+        if run.get("target_error") == target:
+            return True
+        if not answers_target(run, target):
+            self.say(f"[{rq}] {method} {workpiece} seed {seed}: stored for target "
+                     f"{run.get('target_error', 'unknown')}, rerun for {target:.3f}")
+            return False
+        run.setdefault("made_for_target_error", run.get("target_error"))
+        run["target_error"] = target
+        path.write_text(json.dumps(json_ready(run), indent=1))
+        return True
+
     def execute(self, study: Study, todo: list[tuple[str, str, int]], targets: dict[str, float] | None = None) -> None:
-        pending = [(m, w, s) for m, w, s in todo if not self.run_file(study.name, m, w, s).exists()]
+        pending = [(m, w, s) for m, w, s in todo if not self.is_done(study.name, m, w, s, targets)]
         if not pending:
             return
         # one process set per policy the methods need (non-policy methods share the first)
@@ -211,6 +250,8 @@ class Experiment:
                                "segments": [], "force_limit_stops": 0, "in_limit_segment_ratio": 0.0,
                                "in_limit_sample_ratio": 0.0, "ft_max": math.nan, "curve": []}
                     res["model"] = model.name if methods.get(m).needs_policy else ""
+                    if targets is not None:
+                        res["target_error"] = targets[w]
                     res["wall_s"] = time.monotonic() - t0
                     self.save_run(study.name, res)
                     done += 1
