@@ -18,7 +18,9 @@ machine (a shared VM's neighbours, the cell's own processes) falls on both:
    deadline misses.
 
 Compute percentiles over the run: p50 = median of the windows' p50, p99 =
-the worst window's p99, max = the worst window's max. Miss rates are misses
+the worst window's p99, max = the worst window's max. ``write_us`` is the
+part of each cycle spent in the backend's write (for simhw the two
+commands' Zenoh puts, which let the GIL go and wait to get it back). Miss rates are misses
 per cycle; ``miss_ratio`` = controller / empty, each rate floored at one
 miss per run so that the ratio is defined when a loop had none.
 Goal: compute p99 <= 150 us, miss_ratio <= 1.5. ``--fifo P`` runs both
@@ -56,9 +58,11 @@ def empty_loop(seconds: float, period: float, fifo: int = 0) -> dict:
             "lateness_us": realtime.percentiles([v * 1e6 for v in late])}
 
 
-def wait_alive(session, service: str, timeout: float = 60.0) -> None:
+def wait_alive(session, service: str, timeout: float = 60.0, proc: subprocess.Popen | None = None) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
+        if proc is not None and proc.poll() is not None:     # it refused its settings: say why
+            raise RuntimeError(f"{service} exited ({proc.returncode}): {proc.stderr.read()[-2000:]}")
         if any(r.ok is not None for r in session.liveliness().get(f"grind/{CELL}/alive/{service}", timeout=1.0)):
             return
         time.sleep(0.1)
@@ -75,13 +79,17 @@ def empty_loop_process(seconds: float, period: float, fifo: int) -> dict:
 
 
 def controller_run(cell: ProcessSet, session, seconds: float, period: float, fifo: int,
-                   beside=None) -> dict:
+                   beside=None, overrides: tuple[str, ...] = ()) -> dict:
     """The controller's segment; ``beside()`` runs in a thread for the
-    segment's duration (the empty loop) and its result is returned too."""
+    segment's duration (the empty loop) and its result is returned too.
+    ``overrides`` are the controller's own ``--set SECTION.KEY=VALUE``."""
     cmd = [str(BIN), "run", "controller", "--cell", CELL, "--clock", "wall",
            "--set", f'zenoh.connect=["{cell.endpoint}"]', "--set", f"controller.period_s={period}",
            "--set", f"controller.realtime.fifo_priority={fifo}"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    for o in overrides:
+        cmd += ["--set", o]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
     windows: list[dict] = []
     lock = threading.Lock()
 
@@ -91,7 +99,7 @@ def controller_run(cell: ProcessSet, session, seconds: float, period: float, fif
     sub = session.declare_subscriber(f"grind/{CELL}/ctl/stats", on_stats)
     reply: dict = {}
     try:
-        wait_alive(session, "controller")
+        wait_alive(session, "controller", proc=proc)
         query(session, f"grind/{CELL}/hw/reset", {"workpiece": "WP-T1", "seed": 0}, 30)
         time.sleep(1.5)          # the controller holds the arms; the first stats window is start-up
         with lock:
@@ -115,7 +123,7 @@ def controller_run(cell: ProcessSet, session, seconds: float, period: float, fif
         sub.undeclare()
         proc.terminate()
         try:
-            proc.wait(10)
+            proc.communicate(timeout=10)
         except subprocess.TimeoutExpired:
             proc.kill()
     if not got:
@@ -130,9 +138,9 @@ def controller_run(cell: ProcessSet, session, seconds: float, period: float, fif
         "cpu_us": {"p50": statistics.median(w["cpu_us"]["p50"] for w in got),
                    "p99": max(w["cpu_us"]["p99"] for w in got),
                    "max": max(w["cpu_us"]["max"] for w in got)},
-        "lateness_us": {"p50": statistics.median(w["lateness_us"]["p50"] for w in got),
-                        "p99": max(w["lateness_us"]["p99"] for w in got),
-                        "max": max(w["lateness_us"]["max"] for w in got)},
+        **{key: {"p50": statistics.median(w[key]["p50"] for w in got),
+                 "p99": max(w[key]["p99"] for w in got),
+                 "max": max(w[key]["max"] for w in got)} for key in ("lateness_us", "write_us")},
         "segment_reason": reply.get("reason"),
         **({"beside": side} if beside else {}),
     }
@@ -143,7 +151,8 @@ def realtime_loop_priority(fifo: int) -> int:
     return fifo + 1 if fifo and DEFAULTS["realtime"]["loop_above_zenoh"] else fifo
 
 
-def measure(seconds: float, period: float, fifo: int = 0, sequential: bool = False) -> dict:
+def measure(seconds: float, period: float, fifo: int = 0, sequential: bool = False,
+            overrides: tuple[str, ...] = ()) -> dict:
     with ProcessSet(["simhw"], cell=CELL, clock="wall") as cell:
         with cell.session() as session:
             # the controller's loop thread runs one step above its Zenoh threads
@@ -151,10 +160,11 @@ def measure(seconds: float, period: float, fifo: int = 0, sequential: bool = Fal
             loop_fifo = realtime_loop_priority(fifo)
             if sequential:      # the empty loop first, the controller after it
                 empty = empty_loop_process(seconds, period, loop_fifo)
-                ctl = controller_run(cell, session, seconds, period, fifo)
+                ctl = controller_run(cell, session, seconds, period, fifo, overrides=overrides)
             else:
                 ctl = controller_run(cell, session, seconds, period, fifo,
-                                     beside=lambda: empty_loop_process(seconds, period, loop_fifo))
+                                     beside=lambda: empty_loop_process(seconds, period, loop_fifo),
+                                     overrides=overrides)
                 empty = ctl.pop("beside")
     if not empty:
         raise RuntimeError("the empty loop beside the controller gave no result")
@@ -162,6 +172,7 @@ def measure(seconds: float, period: float, fifo: int = 0, sequential: bool = Fal
     return {
         "period_s": period, "seconds": seconds, "fifo_priority": fifo,
         "compute_us": ctl["compute_us"], "cpu_us": ctl["cpu_us"], "lateness_us": ctl["lateness_us"],
+        "write_us": ctl["write_us"], "controller_overrides": list(overrides),
         "miss_rate": ctl["miss_rate"], "empty_miss_rate": empty["miss_rate"],
         "miss_ratio": max(ctl["miss_rate"], floor_c) / max(empty["miss_rate"], floor_e),
         "cycles": ctl["cycles"], "empty_cycles": empty["cycles"],
@@ -179,12 +190,22 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--fifo", type=int, default=0, help="SCHED_FIFO priority for both loops (0: off)")
     parser.add_argument("--sequential", action="store_true",
                         help="run the empty loop before the controller instead of beside it")
+    parser.add_argument("--set", action="append", default=[], metavar="controller.KEY=VALUE",
+                        help="a controller setting for this run (A/B comparisons), e.g. "
+                             "controller.realtime.gil_switch_interval_s=0")
     parser.add_argument("--empty-loop", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.empty_loop:
         print(json.dumps(empty_loop(args.seconds, args.period, args.fifo)))
         return 0
-    r = measure(args.seconds, args.period, args.fifo, args.sequential)
+    bad = [o for o in args.set if not o.startswith("controller.") or "=" not in o]
+    if bad:
+        parser.error(f"--set {bad[0]}: expected controller.KEY=VALUE")
+    try:
+        r = measure(args.seconds, args.period, args.fifo, args.sequential, tuple(args.set))
+    except RuntimeError as exc:
+        print(f"decompgrind bench controller: {exc}", file=sys.stderr)
+        return 1
     if args.json:
         print(json.dumps(r))
         return 0
@@ -193,6 +214,8 @@ def main(argv: list[str]) -> int:
     print(f"controller loop at {1 / r['period_s']:.0f} Hz, {r['seconds']:.0f} s each (demonstration on WP-T1, wall clock{rt})")
     print(f"  compute:      p50 {c['p50']:.0f} us  p99 {c['p99']:.0f} us  max {c['max']:.0f} us   (goal p99 <= 150 us)")
     print(f"  CPU of it:    p50 {u['p50']:.0f} us  p99 {u['p99']:.0f} us  max {u['max']:.0f} us   (the same, minus preemption)")
+    w = r["write_us"]
+    print(f"  of it, write: p50 {w['p50']:.0f} us  p99 {w['p99']:.0f} us  max {w['max']:.0f} us   (the two commands' Zenoh puts)")
     print(f"  wake-up late: p50 {l['p50']:.0f} us  p99 {l['p99']:.0f} us  max {l['max']:.0f} us")
     print(f"  misses:       {r['miss_rate'] * 100:.2f} % of {r['cycles']} cycles")
     print(f"  empty loop ({r['empty_loop']}): {r['empty_miss_rate'] * 100:.2f} % of {r['empty_cycles']} cycles, "

@@ -10,6 +10,7 @@ import ctypes
 import gc
 import logging
 import os
+import sys
 import time
 
 log = logging.getLogger("decompgrind.realtime")
@@ -41,6 +42,15 @@ def prepare(fifo_priority: int = 0, cpus: list[int] | None = None, lock_memory: 
         except OSError as exc:
             log.warning("mlockall unavailable: %s", exc)
     return got
+
+
+def gil_switch_interval(seconds: float) -> float:
+    """How long a thread holding the GIL keeps it while another waits
+    (``sys.setswitchinterval``); 0 leaves CPython's default. Returns the
+    interval in force."""
+    if seconds > 0:
+        sys.setswitchinterval(seconds)
+    return sys.getswitchinterval()
 
 
 def raise_this_thread(fifo_priority: int, by: int = 1) -> int:

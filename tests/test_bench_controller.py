@@ -17,9 +17,11 @@ def test_bench_controller_json_has_the_documented_fields():
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     out = json.loads(proc.stdout.strip().splitlines()[-1])
-    for key in ("compute_us", "cpu_us", "lateness_us"):
+    for key in ("compute_us", "cpu_us", "lateness_us", "write_us"):
         c = out[key]
         assert 0 < c["p50"] <= c["p99"] <= c["max"], (key, c)
+    # the write is a part of each cycle's compute time
+    assert out["write_us"]["p50"] <= out["compute_us"]["p50"] and out["write_us"]["max"] <= out["compute_us"]["max"]
     for key in ("miss_rate", "empty_miss_rate", "miss_ratio"):
         assert math.isfinite(out[key]) and out[key] >= 0, key
     # both loops ran for the segment's length at about 1 kHz: a loop that did
@@ -29,3 +31,11 @@ def test_bench_controller_json_has_the_documented_fields():
     assert out["segment_reason"] is not None
     floor_c, floor_e = 1 / out["cycles"], 1 / out["empty_cycles"]
     assert out["miss_ratio"] == max(out["miss_rate"], floor_c) / max(out["empty_miss_rate"], floor_e)
+
+
+def test_bench_controller_says_which_controller_setting_it_refused():
+    proc = subprocess.run([str(BIN), "bench", "controller", "--json", "--seconds", "1",
+                           "--set", "controller.realtime.gil_switch_interval_s=-1"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0
+    assert "gil_switch_interval_s" in proc.stderr, proc.stderr[-2000:]

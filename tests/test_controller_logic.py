@@ -479,3 +479,20 @@ def test_settings_the_loop_cannot_run_with_are_refused():
     bad["limits"]["follower_workspace_min_m"] = [0.1, -0.2, -0.2]
     with pytest.raises(SettingsError, match="workspace"):
         check_settings(bad)
+    for value in (-1e-4, math.inf, "fast"):
+        bad = settings()
+        bad["realtime"]["gil_switch_interval_s"] = value
+        with pytest.raises(SettingsError, match="gil_switch_interval_s"):
+            check_settings(bad)
+
+
+def test_prepare_shortens_the_gil_switch_interval_for_the_loop():
+    import sys
+    from decompgrind.services.controller.service import prepare
+    before = sys.getswitchinterval()
+    try:
+        got = prepare({"controller": settings()})
+        assert got["gil_switch_interval_s"] == pytest.approx(settings()["realtime"]["gil_switch_interval_s"])
+        assert sys.getswitchinterval() == pytest.approx(got["gil_switch_interval_s"]) and got["gil_switch_interval_s"] < before
+    finally:
+        sys.setswitchinterval(before)

@@ -16,7 +16,8 @@
   client needs a query timeout longer than the job).
 - Published: ``ctl/state`` every cycle that commands the arms (mode, z_f,
   z_l, plane, c_con, err), ``ctl/event``, and ``ctl/stats`` once a second
-  (compute time p50/p99/max, deadline misses, wake-up lateness), computed
+  (compute time p50/p99/max, deadline misses, wake-up lateness, the
+  backend write's time), computed
   off the loop's thread. Log lines go through a queue to a thread: nothing
   is logged synchronously in the loop.
 - The e-stop latches until ``safety/estop {reason: "release"}`` or a reset
@@ -33,6 +34,8 @@ import time
 from array import array
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from decompgrind.shared import realtime
 from decompgrind.shared.runtime import Node, ReplyError
 from decompgrind.shared.settings import SettingsError
@@ -48,8 +51,15 @@ log = logging.getLogger("decompgrind.controller")
 def prepare(cfg: dict) -> dict:
     rt = cfg["controller"]["realtime"]
     got = realtime.prepare(rt["fifo_priority"], rt["cpus"] or None, rt["mlockall"])
+    si = rt["gil_switch_interval_s"]
+    # a bad value is refused by check_settings, with its name, once the node is up
+    got["gil_switch_interval_s"] = realtime.gil_switch_interval(si if _switch_interval_ok(si) else 0.0)
     log.info("realtime: %s", got)
     return got
+
+
+def _switch_interval_ok(value) -> bool:
+    return isinstance(value, (int, float)) and math.isfinite(value) and 0 <= value <= 0.1
 
 
 def check_settings(cfg: dict) -> None:
@@ -69,6 +79,9 @@ def check_settings(cfg: dict) -> None:
         lo, hi = cfg["limits"][f"{arm}_workspace_min_m"], cfg["limits"][f"{arm}_workspace_max_m"]
         if len(lo) != 3 or len(hi) != 3 or any(a >= b for a, b in zip(lo, hi)):
             raise SettingsError(f"controller.limits.{arm}_workspace_*: expected [X, Y, Z] with min < max")
+    if not _switch_interval_ok(cfg["realtime"]["gil_switch_interval_s"]):
+        raise SettingsError("controller.realtime.gil_switch_interval_s: expected 0 (CPython's default) "
+                            f"or seconds up to 0.1, got {cfg['realtime']['gil_switch_interval_s']!r}")
 
 
 @dataclass
@@ -91,6 +104,7 @@ class Stats:
         self.compute = array("d", bytes(8 * capacity))
         self.cpu = array("d", bytes(8 * capacity))
         self.late = array("d", bytes(8 * capacity))
+        self.write = array("d", bytes(8 * capacity))
         self.n = 0
         self.window_start = time.monotonic()
         self.misses_at_start = 0
@@ -99,20 +113,23 @@ class Stats:
         self.thread = threading.Thread(target=self._work, daemon=True, name="ctl-stats")
         self.thread.start()
 
-    def add(self, compute_s: float, cpu_s: float, late_s: float) -> None:
+    def add(self, compute_s: float, cpu_s: float, late_s: float, write_s: float) -> None:
         """One cycle: wall time of its work, CPU time of the loop's thread for
-        it (the same minus preemption), and how late the cycle woke up."""
+        it (the same minus preemption), how late the cycle woke up, and the
+        wall time of the backend's write (the commands leaving the process:
+        where a loop that waits, rather than works, waits)."""
         if self.n < self.capacity:
             self.compute[self.n] = compute_s
             self.cpu[self.n] = cpu_s
             self.late[self.n] = late_s
+            self.write[self.n] = write_s
             self.n += 1
 
     def maybe_flush(self, now: float, t_cell: float, misses: int, cycles: int, extra: dict) -> None:
         if now - self.window_start < 1.0:
             return
         n = self.n
-        self.jobs.put((self.compute[:n], self.cpu[:n], self.late[:n], now - self.window_start,
+        self.jobs.put((self.compute[:n], self.cpu[:n], self.late[:n], self.write[:n], now - self.window_start,
                        misses - self.misses_at_start, t_cell, misses, cycles, extra))
         self.n, self.window_start, self.misses_at_start = 0, now, misses
 
@@ -121,13 +138,15 @@ class Stats:
             job = self.jobs.get()
             if job is None:
                 return
-            compute, cpu, late, window, misses, t_cell, total_misses, cycles, extra = job
+            compute, cpu, late, write, window, misses, t_cell, total_misses, cycles, extra = job
             n = len(compute)
-            cpt = realtime.percentiles([c * 1e6 for c in compute])
-            cpu_us = realtime.percentiles([c * 1e6 for c in cpu])
-            lat = realtime.percentiles([v * 1e6 for v in late])
+            # numpy on the raw buffers: this thread holds the GIL the loop
+            # needs for as short a time as possible
+            cpt, cpu_us, lat, write_us = (realtime.percentiles(np.frombuffer(a, dtype=np.float64) * 1e6)
+                                          for a in (compute, cpu, late, write))
             msg = {"t": t_cell, "window_s": window, "cycles": n, "period_s": self.period,
-                   "compute_us": cpt, "cpu_us": cpu_us, "lateness_us": lat, "deadline_misses": misses,
+                   "compute_us": cpt, "cpu_us": cpu_us, "lateness_us": lat, "write_us": write_us,
+                   "deadline_misses": misses,
                    "miss_rate": misses / n if n else 0.0, "total_misses": total_misses,
                    "total_cycles": cycles, **extra}
             msg = {k: ({kk: (vv if math.isfinite(vv) else 0.0) for kk, vv in v.items()} if isinstance(v, dict) else v)
@@ -184,6 +203,7 @@ class Controller:
         self.deferred: list[tuple[str, dict]] = []          # lockstep: replies waiting for the next tick
         self.state_every = max(1, int(self.cfg["state_every"]))
         self.cycles = 0
+        self.write_s = 0.0
         self.last_t = -math.inf
         self.t_cell = 0.0
         self.armed = False
@@ -312,9 +332,11 @@ class Controller:
         cyc = self.sup.step(follower.t, leader, follower, wall_now, waited_out)
         c = cyc.commands
         seq, t = follower.seq, follower.t
+        w0 = time.perf_counter()
         self.backend.send(
             {"t": t, "seq": seq, "u": c.u_l, "pose_target": c.pose_l, "mode": c.mode},
             {"t": t, "seq": seq, "u": c.u_f, "pose_target": c.pose_f, "mode": c.mode})
+        self.write_s = time.perf_counter() - w0
         segment = cyc.segment
         for e in cyc.events:
             self.event(e.kind, e.detail, segment)
@@ -406,7 +428,7 @@ class Controller:
                         self.event("peer_lost", f"no arm state for {wall_now - self.backend.last_arrival:.3f} s")
                         self._finish(kind, reply)
                     self.command(leader, follower, wall_now)
-                    self.stats.add(time.perf_counter() - start, time.thread_time() - cpu0, late)
+                    self.stats.add(time.perf_counter() - start, time.thread_time() - cpu0, late, self.write_s)
             except BackendError as exc:
                 self.backend_fault(str(exc), follower)
                 time.sleep(0.1)      # the arms are unreachable: retry gently
@@ -457,7 +479,7 @@ class Controller:
                     start, cpu0 = time.perf_counter(), time.thread_time()
                     self.command(leader, follower, time.monotonic(), waited_out)
                     unanswered = False
-                    self.stats.add(time.perf_counter() - start, time.thread_time() - cpu0, 0.0)
+                    self.stats.add(time.perf_counter() - start, time.thread_time() - cpu0, 0.0, self.write_s)
                 elif wall_now - last_tick_wall > wait_s:
                     kind, reply = self.sup.abandon("peer_lost", follower.t)
                     self.event("peer_lost", f"no tick for {wall_now - last_tick_wall:.1f} s")

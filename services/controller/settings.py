@@ -118,6 +118,10 @@ DEFAULTS = {
         "zero_ft_at_start": True,
     },
     # loop_above_zenoh: with fifo_priority P the loop thread runs at P + 1, above
-    # the Zenoh threads that inherited P (they then wait for the loop, not it for them)
-    "realtime": {"fifo_priority": 0, "cpus": [], "mlockall": False, "loop_above_zenoh": True},
+    # the Zenoh threads that inherited P (they then wait for the loop, not it for them).
+    # gil_switch_interval_s: every Zenoh put lets the GIL go, and getting it back
+    # waits for whichever Python thread took it, up to this long (CPython's
+    # default is 5 ms, five control periods); 0 keeps CPython's default.
+    "realtime": {"fifo_priority": 0, "cpus": [], "mlockall": False, "loop_above_zenoh": True,
+                 "gil_switch_interval_s": 0.0002},
 }
