@@ -168,6 +168,9 @@ def follower_ticks(path: Path) -> list[int]:
                    if topic.endswith("hw/follower/state")})
 
 
+ROUTER_IN_FLIGHT_S = 0.05
+
+
 def check_recording_to(lab: Lab, fault: Fault, lost_tick_bound: int = 0) -> list[Path]:
     """The recording holds every tick from the episode's start up to the
     fault, less at most ``lost_tick_bound`` at its end (over all the files:
@@ -283,8 +286,14 @@ def test_kill_router_mid_segment_keeps_the_arms_safe(labs, policy):
         probe.wait(lambda h, s=service: any(a and w > fault.wall for w, n, a in h.alive if n == s), 120,
                    f"{service} reconnected")
     check_force_limit(probe)
-    check_recording_to(lab, fault)
-    print(f"\n[fault router] safe {safe_s * 1000:.0f} ms of cell time after the last setpoint")
+    # the recorder is on the ops host: the ticks the router was carrying to it
+    # when it died (its queues, the TCP links) are gone with it. Bound: the
+    # ticks of the last ROUTER_IN_FLIGHT_S before the kill, as the arms host heard them.
+    in_flight = {m["seq"] for w, m in probe.timed("hw/follower/state")
+                 if fault.wall - ROUTER_IN_FLIGHT_S <= w <= fault.wall}
+    check_recording_to(lab, fault, lost_tick_bound=len(in_flight))
+    print(f"\n[fault router] safe {safe_s * 1000:.0f} ms of cell time after the last setpoint; "
+          f"recording bound {len(in_flight)} ticks in flight")
 
 
 @pytest.mark.slow
