@@ -115,6 +115,9 @@ def controller_run(cell: ProcessSet, session, seconds: float, period: float, fif
             side_thread.start()
         time.sleep(seconds)
         worker.join(30)
+        # the commands' own latency when they leave on the writer thread
+        # (controller.realtime.write_thread): hand-off to put done, last 4096
+        status = query(session, f"grind/{CELL}/controller/status", {}, 10)
         if side_thread is not None:
             side_thread.join(seconds + 90)
         with lock:
@@ -142,6 +145,8 @@ def controller_run(cell: ProcessSet, session, seconds: float, period: float, fif
                  "p99": max(w[key]["p99"] for w in got),
                  "max": max(w[key]["max"] for w in got)} for key in ("lateness_us", "write_us")},
         "segment_reason": reply.get("reason"),
+        "writer": {k: status[k] for k in ("commands_written", "commands_superseded", "write_latency_us")
+                   if k in status},
         **({"beside": side} if beside else {}),
     }
 
@@ -172,7 +177,7 @@ def measure(seconds: float, period: float, fifo: int = 0, sequential: bool = Fal
     return {
         "period_s": period, "seconds": seconds, "fifo_priority": fifo,
         "compute_us": ctl["compute_us"], "cpu_us": ctl["cpu_us"], "lateness_us": ctl["lateness_us"],
-        "write_us": ctl["write_us"], "controller_overrides": list(overrides),
+        "write_us": ctl["write_us"], "writer": ctl["writer"], "controller_overrides": list(overrides),
         "miss_rate": ctl["miss_rate"], "empty_miss_rate": empty["miss_rate"],
         "miss_ratio": max(ctl["miss_rate"], floor_c) / max(empty["miss_rate"], floor_e),
         "cycles": ctl["cycles"], "empty_cycles": empty["cycles"],
@@ -215,7 +220,12 @@ def main(argv: list[str]) -> int:
     print(f"  compute:      p50 {c['p50']:.0f} us  p99 {c['p99']:.0f} us  max {c['max']:.0f} us   (goal p99 <= 150 us)")
     print(f"  CPU of it:    p50 {u['p50']:.0f} us  p99 {u['p99']:.0f} us  max {u['max']:.0f} us   (the same, minus preemption)")
     w = r["write_us"]
-    print(f"  of it, write: p50 {w['p50']:.0f} us  p99 {w['p99']:.0f} us  max {w['max']:.0f} us   (the two commands' Zenoh puts)")
+    print(f"  of it, write: p50 {w['p50']:.0f} us  p99 {w['p99']:.0f} us  max {w['max']:.0f} us   "
+          f"(the two commands' puts, or their hand-off to the writer thread)")
+    if "write_latency_us" in r["writer"]:
+        wl = r["writer"]["write_latency_us"]
+        print(f"  writer thread: hand-off to sent p50 {wl['p50']:.0f} us  p99 {wl['p99']:.0f} us  max {wl['max']:.0f} us, "
+              f"{r['writer']['commands_superseded']} of {r['writer']['commands_written'] + r['writer']['commands_superseded']} pairs superseded")
     print(f"  wake-up late: p50 {l['p50']:.0f} us  p99 {l['p99']:.0f} us  max {l['max']:.0f} us")
     print(f"  misses:       {r['miss_rate'] * 100:.2f} % of {r['cycles']} cycles")
     print(f"  empty loop ({r['empty_loop']}): {r['empty_miss_rate'] * 100:.2f} % of {r['empty_cycles']} cycles, "

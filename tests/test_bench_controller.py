@@ -28,6 +28,10 @@ def test_bench_controller_json_has_the_documented_fields():
     # not run (or ran after the other) would have no or few cycles
     assert out["cycles"] > 1500 and out["empty_cycles"] > 1500, out
     assert out["empty_loop"] == "concurrent"
+    # on the wall clock the commands leave on the writer thread: each pair was sent or superseded
+    w = out["writer"]
+    assert w["commands_written"] > 1500 and 0 <= w["commands_superseded"] < w["commands_written"], w
+    assert 0 < w["write_latency_us"]["p50"] <= w["write_latency_us"]["max"]
     assert out["segment_reason"] is not None
     floor_c, floor_e = 1 / out["cycles"], 1 / out["empty_cycles"]
     assert out["miss_ratio"] == max(out["miss_rate"], floor_c) / max(out["empty_miss_rate"], floor_e)

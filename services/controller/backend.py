@@ -70,7 +70,7 @@ def make_backend(name: str, node, cfg: dict) -> ArmBackend:
     """The backend the settings name: ``simhw`` or ``ur``."""
     if name == "simhw":
         from .backends.simhw import SimhwBackend
-        return SimhwBackend(node)
+        return SimhwBackend(node, write_thread=cfg["realtime"]["write_thread"])
     if name == "ur":
         from .backends.ur import UrBackend
         return UrBackend(cfg)

@@ -5,7 +5,9 @@
   Zenoh's threads inherit them.
 - wall clock: a ``shared.realtime.Pacer`` at ``controller.period_s`` with
   absolute deadlines; every cycle reads the latest states and sends a
-  command to both arms (a hold when idle, a brake when e-stopped).
+  command to both arms (a hold when idle, a brake when e-stopped). With
+  simhw the pair is handed to a writer thread that puts it on the bus
+  (``controller.realtime.write_thread``): the loop never waits in a put.
 - lockstep (docs/architecture.md, "Clocks"): event-driven. A tick is
   answered only while a job (segment, move) runs; in a policy segment tick
   k first waits for the setpoint of its policy tick k - k % decimation (the

@@ -122,6 +122,8 @@ DEFAULTS = {
     # gil_switch_interval_s: every Zenoh put lets the GIL go, and getting it back
     # waits for whichever Python thread took it, up to this long (CPython's
     # default is 5 ms, five control periods); 0 keeps CPython's default.
+    # write_thread: on the wall clock the simhw backend's commands leave on a
+    # writer thread, so the loop never waits inside a Zenoh put
     "realtime": {"fifo_priority": 0, "cpus": [], "mlockall": False, "loop_above_zenoh": True,
-                 "gil_switch_interval_s": 0.0002},
+                 "gil_switch_interval_s": 0.0002, "write_thread": True},
 }

@@ -6,20 +6,93 @@ a malformed state never reaches the loop); commands go out on
 arms have reported the same (seq, t); simhw re-sends a tick it is still
 waiting on, and a reset starts again at seq 0, so the pair (seq, t), not
 seq alone, tells a new tick from a repeat.
+
+On the wall clock the commands leave on a writer thread (``CommandWriter``,
+setting ``controller.realtime.write_thread``), so that the loop never waits
+inside a Zenoh put: a put lets the GIL go and must get it back, which is
+where the loop's long cycles were spent (docs/benchmarks.md). In lockstep
+``send`` puts them itself: each tick's command must go out, in order.
 """
 from __future__ import annotations
 
+import queue
 import threading
 import time
+from array import array
+from collections import deque
+
+from decompgrind.shared import realtime
 
 from ..backend import ArmBackend
+
+
+class CommandWriter:
+    """Puts the latest command pair on its own thread (in the spirit of
+    ros2_control's RealtimePublisher). One slot: a pair the thread has not
+    sent yet is replaced by the newer one and counted as superseded (simhw
+    acts on the latest command it has). The hand-off takes no lock the
+    writer could hold while preempted: a one-element deque and a
+    SimpleQueue of wake-ups, both atomic under the GIL. ``status()`` gives
+    the hand-off to put-done latency of the last 4096 pairs."""
+
+    CAPACITY = 4096
+
+    def __init__(self, pubs):
+        self.pubs = pubs
+        self.box: deque = deque(maxlen=1)
+        self.wake: queue.SimpleQueue = queue.SimpleQueue()
+        self.closing = False
+        self.sent = self.superseded = 0
+        self.latency = array("d", bytes(8 * self.CAPACITY))
+        self.thread = threading.Thread(target=self._work, daemon=True, name="ctl-writer")
+        self.thread.start()
+
+    def hand_off(self, leader_cmd: dict, follower_cmd: dict) -> None:
+        if self.box:
+            self.superseded += 1
+        self.box.append((time.perf_counter(), leader_cmd, follower_cmd))
+        self.wake.put(None)
+
+    def _work(self) -> None:
+        while True:
+            self.wake.get()
+            try:
+                item = self.box.popleft()
+            except IndexError:        # its wake-up came after an earlier one took it
+                item = None
+            if item is not None:
+                t0, leader_cmd, follower_cmd = item
+                try:
+                    self.pubs[0].put(leader_cmd)
+                    self.pubs[1].put(follower_cmd)
+                except Exception:     # the session is closing under us
+                    return
+                self.latency[self.sent % self.CAPACITY] = time.perf_counter() - t0
+                self.sent += 1
+            if self.closing and not self.box:
+                return
+
+    def close(self, timeout: float = 1.0) -> None:
+        """Send what is in the slot (the last brake command), then stop."""
+        self.closing = True
+        self.wake.put(None)
+        self.thread.join(timeout)
+
+    def status(self) -> dict:
+        n = min(self.sent, self.CAPACITY)
+        out = {"commands_written": self.sent, "commands_superseded": self.superseded}
+        if n:
+            out["write_latency_us"] = realtime.percentiles([v * 1e6 for v in self.latency[:n]])
+        return out
 
 
 class SimhwBackend(ArmBackend):
     features = frozenset({"lockstep", "operator", "protective_stop"})
 
-    def __init__(self, node):
+    def __init__(self, node, write_thread: bool = True):
         self.node = node
+        self.write_thread = write_thread and node.clock != "lockstep"
+        self.writer: CommandWriter | None = None
         self.cond = threading.Condition()
         self.latest: list[dict | None] = [None, None]
         self.arrivals = 0          # complete pairs seen
@@ -32,6 +105,8 @@ class SimhwBackend(ArmBackend):
 
     def connect(self) -> None:
         self.pubs = (self.node.publisher("hw/leader/command"), self.node.publisher("hw/follower/command"))
+        if self.write_thread:
+            self.writer = CommandWriter(self.pubs)
         self.node.subscribe("hw/leader/state", self._on_state(0))
         self.node.subscribe("hw/follower/state", self._on_state(1))
 
@@ -70,8 +145,11 @@ class SimhwBackend(ArmBackend):
             self.cond.notify_all()
 
     def send(self, leader_cmd: dict, follower_cmd: dict) -> tuple[dict, dict]:
-        self.pubs[0].put(leader_cmd)
-        self.pubs[1].put(follower_cmd)
+        if self.writer is not None:
+            self.writer.hand_off(leader_cmd, follower_cmd)
+        else:
+            self.pubs[0].put(leader_cmd)
+            self.pubs[1].put(follower_cmd)
         return leader_cmd, follower_cmd
 
     def stop(self) -> None:
@@ -80,7 +158,13 @@ class SimhwBackend(ArmBackend):
         pass
 
     def disconnect(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+            self.writer = None
         self.pubs = None
 
     def status(self) -> dict:
-        return {"state_pairs": self.arrivals, "repeated_ticks": self.repeats}
+        out = {"state_pairs": self.arrivals, "repeated_ticks": self.repeats}
+        if self.writer is not None:
+            out.update(self.writer.status())
+        return out
