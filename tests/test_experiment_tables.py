@@ -125,3 +125,25 @@ def test_stored_runs_made_for_another_target_are_rerun_or_relabelled(tmp_path):
     stored = json.loads((d / "proposed__WP-E1__s0.json").read_text())
     assert stored["target_error"] == 4.7 and stored["made_for_target_error"] == 4.5
     assert exp.is_done("rq1", "proposed", "WP-E1", 0, None) is False
+
+
+def test_tables_only_rebuilds_from_stored_runs_and_leaves_out_runs_made_for_another_target(tmp_path):
+    import json
+    from decompgrind.services.sequencer.experiment import Experiment
+    said = []
+    exp = Experiment(out=tmp_path, assets=None, reps=1, tables_only=True, say=said.append)
+    for w in ("WP-E1", "WP-E2", "WP-E3"):
+        exp.save_run("rq1", {**run("proposed", w, 0, 300.0, error=1.0, initial=21.0), "end": "converged"})
+    target = 1.0 + 0.2 * (21.0 - 1.0)          # 5.0
+    exp.save_run("rq3", {**run("proposed", "WP-E1", 0, 200.0, error=4.0, initial=21.0), "end": "target_error",
+                         "curve": [[60.0, 21.0], [120.0, 9.0], [200.0, 4.0]], "target_error": target})
+    exp.save_run("rq3", {**run("proposed", "WP-E2", 0, 250.0, error=8.0, initial=21.0), "end": "target_error",
+                         "curve": [[60.0, 21.0], [250.0, 8.0]], "target_error": 8.5})   # stops too early for 5.0
+    summary = exp.study("rq3")
+    assert summary["targets"]["WP-E1"] == pytest.approx(target)
+    assert set(summary["cells"]["proposed"]) == {"WP-E1"}           # WP-E2's run answers another target
+    assert any("left out of the tables" in s and "proposed/WP-E2/s0" in s for s in said)
+    assert any("runs missing (--tables-only" in s for s in said)
+    assert (tmp_path / "table_all_execution_time.md").exists()
+    # nothing was run: the stale run is still on disk as it was
+    assert json.loads(exp.run_file("rq3", "proposed", "WP-E2", 0).read_text())["target_error"] == 8.5

@@ -165,6 +165,7 @@ class Experiment:
     only_methods: tuple[str, ...] = ()
     only_workpieces: tuple[str, ...] = ()
     say: callable = print
+    tables_only: bool = False       # rebuild tables and figures from the stored runs, run nothing
 
     def runs_dir(self, rq: str) -> Path:
         return self.out / "runs" / rq
@@ -186,7 +187,7 @@ class Experiment:
         first when they are missing)."""
         have = [r for r in self.load_runs("rq1") if r["method"] == "proposed"]
         needed = [w for w in WP_E if not any(r["workpiece"] == w for r in have)]
-        if needed:
+        if needed and not self.tables_only:
             self.say(f"[rq3] RQ1's Proposed runs are needed for the target error: running them on {', '.join(needed)}")
             self.execute(STUDIES["rq1"], [(m, w, s) for m, w, s in self.plan(STUDIES["rq1"])
                                           if m == "proposed" and w in needed])
@@ -219,6 +220,10 @@ class Experiment:
     def execute(self, study: Study, todo: list[tuple[str, str, int]], targets: dict[str, float] | None = None) -> None:
         pending = [(m, w, s) for m, w, s in todo if not self.is_done(study.name, m, w, s, targets)]
         if not pending:
+            return
+        if self.tables_only:
+            self.say(f"[{study.name}] {len(pending)} runs missing (--tables-only: not run): "
+                     + ", ".join(f"{m}/{w}/s{s}" for m, w, s in pending))
             return
         # one process set per policy the methods need (non-policy methods share the first)
         groups: dict[str, list] = {}
@@ -298,6 +303,15 @@ class Experiment:
         runs = self.load_runs(name)
         if name == "rq4":
             runs += [r for r in self.load_runs("rq3") if r["method"] == "proposed" and r["workpiece"] == "WP-E2"]
+        if targets is not None:
+            # a run made for another target that does not answer this one (only
+            # left when --tables-only did not rerun it) is not in the tables
+            stale = [r for r in runs if r.get("target_error") != targets.get(r["workpiece"])
+                     and not answers_target(r, targets.get(r["workpiece"], math.nan))]
+            if stale:
+                self.say(f"[{name}] left out of the tables, made for another target error: "
+                         + ", ".join(f"{r['method']}/{r['workpiece']}/s{r['seed']}" for r in stale))
+                runs = [r for r in runs if r not in stale]
         summary = tables_for(study, runs, self.out, targets)
         from . import figures
         figures.for_study(study, runs, self.out, self.runs_dir(name))
@@ -393,6 +407,8 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--epochs", type=int, help="maximum training epochs")
     parser.add_argument("--patience", type=int, help="early stopping: epochs without a better validation loss")
     parser.add_argument("--log-dir", help="service logs")
+    parser.add_argument("--tables-only", action="store_true",
+                        help="rebuild the tables and figures from the stored runs; run and train nothing")
     add_settings_args(parser)
     args = parser.parse_args(argv)
     say = lambda text: print(text, file=sys.stderr, flush=True)  # noqa: E731
@@ -407,7 +423,8 @@ def main(argv: list[str]) -> int:
     exp = Experiment(out=Path(args.out), assets=assets, reps=args.reps, clock=clock, overrides=overrides,
                      log_dir=Path(args.log_dir) if args.log_dir else None,
                      only_methods=tuple(args.methods.split(",")) if args.methods else (),
-                     only_workpieces=tuple(args.workpieces.split(",")) if args.workpieces else (), say=say)
+                     only_workpieces=tuple(args.workpieces.split(",")) if args.workpieces else (), say=say,
+                     tables_only=args.tables_only)
     # RQ2 first: it needs one policy and the shortest episodes; RQ3 and RQ4 need RQ1's Proposed runs
     which = ["rq2", "rq1", "rq3", "rq4"] if args.which == "all" else [args.which]
     if args.fresh:
