@@ -91,7 +91,8 @@ def test_figures_are_written(tmp_path):
 
 
 def target_run(end, errors):
-    return {"end": end, "curve": [[60.0 * i, e] for i, e in enumerate(errors)]}
+    return {"method": "proposed", "workpiece": "WP-E1", "end": end,
+            "curve": [[60.0 * i, e] for i, e in enumerate(errors)]}
 
 
 def test_a_run_that_reached_its_target_answers_a_new_target_only_if_it_stops_at_the_same_observation():
@@ -142,8 +143,32 @@ def test_tables_only_rebuilds_from_stored_runs_and_leaves_out_runs_made_for_anot
     summary = exp.study("rq3")
     assert summary["targets"]["WP-E1"] == pytest.approx(target)
     assert set(summary["cells"]["proposed"]) == {"WP-E1"}           # WP-E2's run answers another target
-    assert any("left out of the tables" in s and "proposed/WP-E2/s0" in s for s in said)
+    assert any("left out of the tables, stale" in s and "proposed/WP-E2/s0" in s for s in said)
     assert any("runs missing (--tables-only" in s for s in said)
     assert (tmp_path / "table_all_execution_time.md").exists()
     # nothing was run: the stale run is still on disk as it was
     assert json.loads(exp.run_file("rq3", "proposed", "WP-E2", 0).read_text())["target_error"] == 8.5
+
+
+def test_stored_runs_made_with_another_policy_are_rerun(tmp_path):
+    import json
+    from decompgrind.services.sequencer.assets import Assets
+    from decompgrind.services.sequencer.experiment import Experiment
+    assets = Assets(tmp_path / "models")
+    info = assets.model_path("wp-t").with_suffix(".json")
+    info.parent.mkdir(parents=True)
+    info.write_text(json.dumps({"model_id": "lcfa-now"}))
+    exp = Experiment(out=tmp_path, assets=assets, say=lambda _t: None)
+    d = exp.runs_dir("rq1")
+    d.mkdir(parents=True)
+    for seed, model_id in ((0, "lcfa-now"), (1, "lcfa-before"), (2, None)):
+        r = {**target_run("converged", [21.9, 8.0, 1.2]), "seed": seed}
+        if model_id:
+            r["model_id"] = model_id
+        (d / f"proposed__WP-E1__s{seed}.json").write_text(json.dumps(r))
+    assert exp.is_done("rq1", "proposed", "WP-E1", 0, None)
+    assert not exp.is_done("rq1", "proposed", "WP-E1", 1, None)     # the policy was retrained since
+    assert exp.is_done("rq1", "proposed", "WP-E1", 2, None)         # made before runs kept their policy's id
+    (d / "csp-hyb__WP-E1__s0.json").write_text(json.dumps({**target_run("converged", [21.9, 1.0]),
+                                                           "method": "csp-hyb", "model_id": ""}))
+    assert exp.is_done("rq1", "csp-hyb", "WP-E1", 0, None)          # no policy, nothing to compare

@@ -18,9 +18,11 @@ Every episode runs over Zenoh on a lockstep process set (one per policy:
 the lcfa service serves one checkpoint); repetition i uses seed i. Each
 run's result is kept as JSON under results/runs/<rq>/ and reused when the
 command is run again (--fresh starts over), so an interrupted experiment
-resumes where it stopped. An RQ3/RQ4 run keeps the target error it was made
-for; when RQ1 gains seeds the targets move, and a stored run is kept only
-if its error curve shows it would have ended at the same observation.
+resumes where it stopped. A run keeps the id of the policy it ran and is
+made again when that policy was retrained. An RQ3/RQ4 run keeps the target
+error it was made for; when RQ1 gains seeds the targets move, and a stored
+run is kept only if its error curve shows it would have ended at the same
+observation. --tables-only rebuilds tables and figures and runs nothing.
 """
 from __future__ import annotations
 
@@ -195,26 +197,45 @@ class Experiment:
         return {w: rq3_target([r for r in have if r["workpiece"] == w]) for w in WP_E
                 if any(r["workpiece"] == w for r in have)}
 
+    def model_id(self, method: str) -> str | None:
+        """The id of the policy the method would run now (None: no policy,
+        or none trained yet)."""
+        m = methods.get(method)
+        if not m.needs_policy or self.assets is None:
+            return None
+        info = self.assets.model_path(m.model).with_suffix(".json")
+        return json.loads(info.read_text()).get("model_id") if info.exists() else None
+
+    def stale(self, run: dict, targets: dict[str, float] | None) -> str | None:
+        """Why a stored run no longer counts, or None: it was made with
+        another policy than the one its method runs now (retrained), or for
+        another target error (RQ3's targets move when RQ1 gains seeds) and
+        its curve does not show that it ends the same way under the new one."""
+        current = self.model_id(run["method"])
+        if run.get("model_id") and current and run["model_id"] != current:
+            return f"made with policy {run['model_id']}, not {current}"
+        if targets is None:
+            return None
+        target = targets.get(run["workpiece"], math.nan)
+        if run.get("target_error") != target and not answers_target(run, target):
+            return f"made for target {run.get('target_error', 'unknown')}, not {target:.3f}"
+        return None
+
     def is_done(self, rq: str, method: str, workpiece: str, seed: int, targets: dict[str, float] | None) -> bool:
-        """A stored run counts unless it was made for another target error
-        (RQ3's targets move when RQ1 gains seeds) and its curve does not
-        show that it ends the same way under the new one."""
+        """A stored run counts unless it is stale; one that answers a moved
+        target is relabelled with it."""
         path = self.run_file(rq, method, workpiece, seed)
         if not path.exists():
             return False
-        if targets is None:
-            return True
         run = json.loads(path.read_text())
-        target = targets[workpiece]
-        if run.get("target_error") == target:
-            return True
-        if not answers_target(run, target):
-            self.say(f"[{rq}] {method} {workpiece} seed {seed}: stored for target "
-                     f"{run.get('target_error', 'unknown')}, rerun for {target:.3f}")
+        why = self.stale(run, targets)
+        if why is not None:
+            self.say(f"[{rq}] {method} {workpiece} seed {seed}: {why}: run again")
             return False
-        run.setdefault("made_for_target_error", run.get("target_error"))
-        run["target_error"] = target
-        path.write_text(json.dumps(json_ready(run), indent=1))
+        if targets is not None and run.get("target_error") != targets[workpiece]:
+            run.setdefault("made_for_target_error", run.get("target_error"))
+            run["target_error"] = targets[workpiece]
+            path.write_text(json.dumps(json_ready(run), indent=1))
         return True
 
     def execute(self, study: Study, todo: list[tuple[str, str, int]], targets: dict[str, float] | None = None) -> None:
@@ -255,6 +276,7 @@ class Experiment:
                                "segments": [], "force_limit_stops": 0, "in_limit_segment_ratio": 0.0,
                                "in_limit_sample_ratio": 0.0, "ft_max": math.nan, "curve": []}
                     res["model"] = model.name if methods.get(m).needs_policy else ""
+                    res["model_id"] = self.model_id(m) or ""
                     if targets is not None:
                         res["target_error"] = targets[w]
                     res["wall_s"] = time.monotonic() - t0
@@ -303,15 +325,13 @@ class Experiment:
         runs = self.load_runs(name)
         if name == "rq4":
             runs += [r for r in self.load_runs("rq3") if r["method"] == "proposed" and r["workpiece"] == "WP-E2"]
-        if targets is not None:
-            # a run made for another target that does not answer this one (only
-            # left when --tables-only did not rerun it) is not in the tables
-            stale = [r for r in runs if r.get("target_error") != targets.get(r["workpiece"])
-                     and not answers_target(r, targets.get(r["workpiece"], math.nan))]
-            if stale:
-                self.say(f"[{name}] left out of the tables, made for another target error: "
-                         + ", ".join(f"{r['method']}/{r['workpiece']}/s{r['seed']}" for r in stale))
-                runs = [r for r in runs if r not in stale]
+        # a stale run (only left when --tables-only did not rerun it) is not in the tables
+        stale = [r for r in runs if self.stale(r, targets) is not None]
+        if stale:
+            self.say(f"[{name}] left out of the tables, stale: "
+                     + ", ".join(f"{r['method']}/{r['workpiece']}/s{r['seed']} ({self.stale(r, targets)})"
+                                 for r in stale))
+            runs = [r for r in runs if r not in stale]
         summary = tables_for(study, runs, self.out, targets)
         from . import figures
         figures.for_study(study, runs, self.out, self.runs_dir(name))
