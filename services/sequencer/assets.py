@@ -79,16 +79,15 @@ SOURCES: dict[str, list[tuple[str, str]]] = {
 # contact), and one decimation phase keeps a BCIL training on 2 CPU cores
 # within about half an hour. The single-plane sets keep every tick: with
 # --demonstrated-only the WP-T policy stopped 0.05 mm short of WP-S1's
-# plane (docs/lcfa.md). The GCSP-segmented set (RQ4) is 4 episodes of
-# many short segments, 6 training sequences: at the experiment's 40 epochs
-# it had not fit its own data (train loss 0.74 against the mean
-# predictor's 1.12, still falling; WP-T's reached 0.10), which would have
-# decided RQ4 by under-training. It trains until its validation loss stops
-# improving (patience 10), up to 300 epochs.
+# plane (docs/lcfa.md). The GCSP-segmented set (RQ4) fits its data far
+# worse than WP-T's (train loss 0.74 against the mean predictor's 1.12;
+# WP-T's 0.10) and that is not the 40-epoch cap: trained up to 300 epochs
+# it stopped early at 56 with validation loss 0.765 against 0.767
+# (docs/results.md, RQ4).
 SET_TRAINING: dict[str, list[str]] = {
     "wp-e1": ["--phases", "1", "--demonstrated-only"],
     "wp-e-all": ["--phases", "1", "--demonstrated-only"],
-    "wp-e1-gcsp": ["--demonstrated-only", "--epochs", "300"],
+    "wp-e1-gcsp": ["--demonstrated-only"],
 }
 
 
