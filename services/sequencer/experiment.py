@@ -326,12 +326,11 @@ class Experiment:
         if name == "rq4":
             runs += [r for r in self.load_runs("rq3") if r["method"] == "proposed" and r["workpiece"] == "WP-E2"]
         # a stale run (only left when --tables-only did not rerun it) is not in the tables
-        stale = [r for r in runs if self.stale(r, targets) is not None]
-        if stale:
+        why = [self.stale(r, targets) for r in runs]
+        if any(why):
             self.say(f"[{name}] left out of the tables, stale: "
-                     + ", ".join(f"{r['method']}/{r['workpiece']}/s{r['seed']} ({self.stale(r, targets)})"
-                                 for r in stale))
-            runs = [r for r in runs if r not in stale]
+                     + ", ".join(f"{r['method']}/{r['workpiece']}/s{r['seed']} ({w})" for r, w in zip(runs, why) if w))
+            runs = [r for r, w in zip(runs, why) if not w]
         summary = tables_for(study, runs, self.out, targets)
         from . import figures
         figures.for_study(study, runs, self.out, self.runs_dir(name))

@@ -21,6 +21,8 @@ import time
 from array import array
 from collections import deque
 
+import numpy as np
+
 from decompgrind.shared import realtime
 
 from ..backend import ArmBackend
@@ -82,7 +84,8 @@ class CommandWriter:
         n = min(self.sent, self.CAPACITY)
         out = {"commands_written": self.sent, "commands_superseded": self.superseded}
         if n:
-            out["write_latency_us"] = realtime.percentiles([v * 1e6 for v in self.latency[:n]])
+            # numpy on the raw buffer: a status query holds the GIL the loop needs only briefly
+            out["write_latency_us"] = realtime.percentiles(np.frombuffer(self.latency, dtype=np.float64)[:n] * 1e6)
         return out
 
 
