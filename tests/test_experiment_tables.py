@@ -172,3 +172,16 @@ def test_stored_runs_made_with_another_policy_are_rerun(tmp_path):
     (d / "csp-hyb__WP-E1__s0.json").write_text(json.dumps({**target_run("converged", [21.9, 1.0]),
                                                            "method": "csp-hyb", "model_id": ""}))
     assert exp.is_done("rq1", "csp-hyb", "WP-E1", 0, None)          # no policy, nothing to compare
+
+
+def test_seeds_split_a_study_over_streams(tmp_path):
+    from decompgrind.services.sequencer.experiment import STUDIES, Experiment, main
+    exp = Experiment(out=tmp_path, assets=None, reps=3, only_methods=("proposed-wpe",), only_seeds=(1, 2))
+    assert exp.plan(STUDIES["rq4"]) == [("proposed-wpe", "WP-E2", 1), ("proposed-wpe", "WP-E2", 2)]
+    assert [s for _, _, s in Experiment(out=tmp_path, assets=None, reps=2,
+                                        only_methods=("proposed-wpe",)).plan(STUDIES["rq4"])] == [0, 1]
+    for bad in ("3", "x", "-1"):       # outside 0..reps-1, or not a number: refused before anything runs
+        with pytest.raises(SystemExit) as stop:
+            main(["rq4", "--reps", "3", "--seeds", bad, "--out", str(tmp_path / "out")])
+        assert stop.value.code == 2
+    assert not (tmp_path / "out").exists()

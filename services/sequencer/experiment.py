@@ -166,6 +166,7 @@ class Experiment:
     log_dir: Path | None = None
     only_methods: tuple[str, ...] = ()
     only_workpieces: tuple[str, ...] = ()
+    only_seeds: tuple[int, ...] = ()    # a subset of 0..reps-1 (split one study's repetitions over streams or hosts)
     say: callable = print
     tables_only: bool = False       # rebuild tables and figures from the stored runs, run nothing
 
@@ -182,7 +183,8 @@ class Experiment:
     def plan(self, study: Study) -> list[tuple[str, str, int]]:
         ms = [m for m in study.methods if not self.only_methods or m in self.only_methods]
         ws = [w for w in study.workpieces if not self.only_workpieces or w in self.only_workpieces]
-        return [(m, w, seed) for m in ms for w in ws for seed in range(self.reps)]
+        seeds = [s for s in range(self.reps) if not self.only_seeds or s in self.only_seeds]
+        return [(m, w, seed) for m in ms for w in ws for seed in seeds]
 
     def targets(self) -> dict[str, float]:
         """RQ3's target error per workpiece, from RQ1's Proposed runs (run them
@@ -421,6 +423,8 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--fresh", action="store_true", help="discard the stored runs of the chosen studies first")
     parser.add_argument("--methods", help="comma-separated subset of the studies' methods")
     parser.add_argument("--workpieces", help="comma-separated subset of the studies' workpieces")
+    parser.add_argument("--seeds", help="comma-separated subset of the seeds 0..reps-1 to run (to split the "
+                        "repetitions over processes or hosts writing into one results folder)")
     parser.add_argument("--hidden", type=int, help="LSTM units per layer for training (default: lcfa's setting)")
     parser.add_argument("--layers", type=int, help="LSTM layers for training")
     parser.add_argument("--epochs", type=int, help="maximum training epochs")
@@ -430,6 +434,12 @@ def main(argv: list[str]) -> int:
                         help="rebuild the tables and figures from the stored runs; run and train nothing")
     add_settings_args(parser)
     args = parser.parse_args(argv)
+    try:
+        only_seeds = tuple(int(v) for v in args.seeds.split(",")) if args.seeds else ()
+    except ValueError:
+        parser.error(f"--seeds {args.seeds!r}: comma-separated integers expected")
+    if any(not 0 <= s < args.reps for s in only_seeds):
+        parser.error(f"--seeds {args.seeds!r}: each seed must be in 0..{args.reps - 1} (--reps {args.reps})")
     say = lambda text: print(text, file=sys.stderr, flush=True)  # noqa: E731
     train_args = list(EXPERIMENT_TRAINING)
     for flag in ("hidden", "layers", "epochs", "patience"):
@@ -442,7 +452,8 @@ def main(argv: list[str]) -> int:
     exp = Experiment(out=Path(args.out), assets=assets, reps=args.reps, clock=clock, overrides=overrides,
                      log_dir=Path(args.log_dir) if args.log_dir else None,
                      only_methods=tuple(args.methods.split(",")) if args.methods else (),
-                     only_workpieces=tuple(args.workpieces.split(",")) if args.workpieces else (), say=say,
+                     only_workpieces=tuple(args.workpieces.split(",")) if args.workpieces else (),
+                     only_seeds=only_seeds, say=say,
                      tables_only=args.tables_only)
     # RQ2 first: it needs one policy and the shortest episodes; RQ3 and RQ4 need RQ1's Proposed runs
     which = ["rq2", "rq1", "rq3", "rq4"] if args.which == "all" else [args.which]
