@@ -185,3 +185,14 @@ def test_seeds_split_a_study_over_streams(tmp_path):
             main(["rq4", "--reps", "3", "--seeds", bad, "--out", str(tmp_path / "out")])
         assert stop.value.code == 2
     assert not (tmp_path / "out").exists()
+
+
+def test_train_seed_reaches_every_policy_training():
+    """--train-seed (like --epochs) goes into the `decompgrind train` arguments
+    of every policy the experiment trains, after the recipe so that it wins."""
+    import argparse
+    from decompgrind.services.sequencer.experiment import EXPERIMENT_TRAINING, training_args
+    plain = argparse.Namespace(hidden=None, layers=None, epochs=None, patience=None, train_seed=None)
+    assert training_args(plain) == EXPERIMENT_TRAINING
+    seeded = argparse.Namespace(hidden=None, layers=None, epochs=150, patience=None, train_seed=2)
+    assert training_args(seeded) == EXPERIMENT_TRAINING + ["--epochs", "150", "--seed", "2"]

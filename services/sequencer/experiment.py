@@ -413,6 +413,17 @@ def _num(v: float) -> str:
     return "" if v is None or not math.isfinite(v) else f"{v:.4f}"
 
 
+def training_args(args: argparse.Namespace) -> list[str]:
+    """`decompgrind train` arguments of every policy: the experiment's recipe
+    and what the command line changes of it."""
+    out = list(EXPERIMENT_TRAINING)
+    for flag, train_flag in (("hidden", "--hidden"), ("layers", "--layers"), ("epochs", "--epochs"),
+                             ("patience", "--patience"), ("train_seed", "--seed")):
+        if getattr(args, flag) is not None:
+            out += [train_flag, str(getattr(args, flag))]
+    return out
+
+
 def main(argv: list[str]) -> int:
     from decompgrind.services.cli import add_settings_args, settings_overrides
     parser = argparse.ArgumentParser(prog="decompgrind experiment", description=__doc__.split("\n\n")[0])
@@ -429,6 +440,8 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--layers", type=int, help="LSTM layers for training")
     parser.add_argument("--epochs", type=int, help="maximum training epochs")
     parser.add_argument("--patience", type=int, help="early stopping: epochs without a better validation loss")
+    parser.add_argument("--train-seed", type=int, help="training seed of the policies (default: lcfa's setting); "
+                        "give them a --models folder of their own")
     parser.add_argument("--log-dir", help="service logs")
     parser.add_argument("--tables-only", action="store_true",
                         help="rebuild the tables and figures from the stored runs; run and train nothing")
@@ -441,10 +454,7 @@ def main(argv: list[str]) -> int:
     if any(not 0 <= s < args.reps for s in only_seeds):
         parser.error(f"--seeds {args.seeds!r}: each seed must be in 0..{args.reps - 1} (--reps {args.reps})")
     say = lambda text: print(text, file=sys.stderr, flush=True)  # noqa: E731
-    train_args = list(EXPERIMENT_TRAINING)
-    for flag in ("hidden", "layers", "epochs", "patience"):
-        if getattr(args, flag) is not None:
-            train_args += [f"--{flag}", str(getattr(args, flag))]
+    train_args = training_args(args)
     clock = args.clock or "lockstep"
     overrides = [o for o in settings_overrides(args) if not o.startswith("clock=")]
     assets = Assets(Path(args.models), clock=clock, train_args=train_args, overrides=overrides, log=say,
