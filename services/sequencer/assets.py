@@ -79,11 +79,10 @@ SOURCES: dict[str, list[tuple[str, str]]] = {
 # contact), and one decimation phase keeps a BCIL training on 2 CPU cores
 # within about half an hour. The single-plane sets keep every tick: with
 # --demonstrated-only the WP-T policy stopped 0.05 mm short of WP-S1's
-# plane (docs/lcfa.md). The GCSP-segmented set (RQ4) fits its data far
-# worse than WP-T's (train loss 0.74 against the mean predictor's 1.12;
-# WP-T's 0.10) and that is not the 40-epoch cap: trained up to 300 epochs
-# it stopped early at 56 with validation loss 0.765 against 0.767
-# (docs/results.md, RQ4).
+# plane (docs/lcfa.md). The GCSP-segmented set (RQ4) fits its data worse
+# than WP-T's (validation loss 0.56 against the mean predictor's 1.12;
+# WP-T's 0.15) and that is not the 40-epoch cap: it stops early (best
+# epoch 27 of 37; docs/results.md, RQ4).
 SET_TRAINING: dict[str, list[str]] = {
     "wp-e1": ["--phases", "1", "--demonstrated-only"],
     "wp-e-all": ["--phases", "1", "--demonstrated-only"],
