@@ -5,6 +5,7 @@ import re
 
 PREFIX = "grind"
 _CELL_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+_CLAIM_RE = re.compile(r"^[0-9a-f]{32}$")
 
 
 def check_cell(cell: str) -> str:
@@ -27,3 +28,11 @@ def relative(cell: str, absolute: str) -> str:
 
 def alive(cell: str, service: str) -> str:
     return key(cell, f"alive/{service}")
+
+
+def claim(cell: str, claim_id: str) -> str:
+    """The liveliness token a pool replica holds while it has a pooled query
+    of ``cell`` queued or in hand (docs/reliability.md, "Planner pool")."""
+    if not _CLAIM_RE.match(claim_id):
+        raise ValueError(f"claim id {claim_id!r}: expected 32 lowercase hex digits")
+    return key(cell, f"claim/{claim_id}")

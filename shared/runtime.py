@@ -22,11 +22,13 @@ from __future__ import annotations
 import json
 import logging
 import os
+import queue
 import signal
 import socket
 import sys
 import threading
 import time
+import uuid
 from collections import defaultdict
 from typing import Any, Callable
 
@@ -50,6 +52,13 @@ QOS = {
 
 # How often a query on a pooled key asks again while no replica is free.
 POOL_RETRY_S = 0.1
+# A pooled query carries a claim id; the replica that takes it holds the
+# liveliness token claim/<id> until it has answered. A free replica claims at
+# once: none by POOL_CLAIM_S and the query was lost on its way.
+POOL_CLAIM_S = 10.0
+# A claim that went away (the replica is dead): how long its answer, sent
+# before the token went, may still be on the way.
+POOL_RELEASE_GRACE_S = 5.0
 
 
 class UndeclaredKey(RuntimeError):
@@ -67,6 +76,92 @@ class NoReply(QueryFailed):
 
 class ReplyError(Exception):
     """Raise from a query handler to answer with a clear error."""
+
+
+# --- pooled queries ----------------------------------------------------------
+
+class ClaimedQueryable:
+    """The queryable of a pooled key (graph: pool = true). A query that
+    carries a claim id (a pooled ``Node.query``) is claimed on receipt: the
+    liveliness token ``claim/<id>`` of its cell is held until the query is
+    answered, and the caller asks again if it goes without an answer. Queries
+    are handled one at a time on a worker thread, so that Zenoh's threads stay
+    free (the service still answers its status while it works), and a query
+    waiting its turn is claimed already. ``idle_only``: declared (as a
+    *complete* queryable) only while no query is waiting or in hand, so that
+    Zenoh sends each query to a free replica of a pool (services/gcsp/pool.py)."""
+
+    def __init__(self, session: zenoh.Session, key: str, callback: Callable[[zenoh.Query], None],
+                 idle_only: bool = False):
+        self.session, self.key, self.callback, self.idle_only = session, key, callback, idle_only
+        self._lock = threading.Lock()
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._active = 0
+        self._closed = False
+        self._queryable = None
+        self.taken = 0
+        self.bad_claims = 0
+        self._worker = threading.Thread(target=self._work, daemon=True, name="claimed-worker")
+        self._worker.start()
+        with self._lock:
+            self._offer()
+
+    def _offer(self) -> None:
+        if self._queryable is None and not self._closed:
+            self._queryable = self.session.declare_queryable(self.key, self._on_query, complete=self.idle_only)
+
+    def _withdraw(self) -> None:
+        if self._queryable is not None:
+            self._queryable.undeclare()
+            self._queryable = None
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        with self._lock:
+            self._active += 1
+            self.taken += 1
+            if self.idle_only:
+                self._withdraw()
+        self._queue.put((query, self._claim(query)))
+
+    def _claim(self, query: zenoh.Query):
+        if query.attachment is None:
+            return None             # not a pooled Node.query (the zenoh CLI, say): nothing to claim
+        try:
+            parts = str(query.key_expr).split("/")
+            if len(parts) < 3 or parts[0] != keys.PREFIX:
+                raise ValueError(f"{query.key_expr} is not a cell key")
+            claim_key = keys.claim(keys.check_cell(parts[1]), query.attachment.to_bytes().decode("ascii"))
+        except (ValueError, UnicodeDecodeError) as exc:
+            self.bad_claims += 1
+            log.warning("%s: query with a bad claim id, answered without a claim: %s", self.key, exc)
+            return None
+        return self.session.liveliness().declare_token(claim_key)
+
+    def _work(self) -> None:
+        while (item := self._queue.get()) is not None:
+            query, claim = item
+            try:
+                self.callback(query)
+            except Exception:               # the callback answers its own errors; this is a bug in it
+                log.exception("%s: query callback failed", self.key)
+            finally:
+                query.drop()                # the final reply: the caller stops waiting
+                if claim is not None:
+                    claim.undeclare()
+                with self._lock:
+                    self._active -= 1
+                    if self._active == 0:
+                        self._offer()
+
+    @property
+    def busy(self) -> bool:
+        return self._active > 0
+
+    def undeclare(self) -> None:
+        with self._lock:
+            self._closed = True
+            self._withdraw()
+        self._queue.put(None)
 
 
 # --- logging ---------------------------------------------------------------
@@ -328,7 +423,11 @@ class Node:
     def serve(self, rel: str, handler: Callable[[dict], dict], schema: str | None = None) -> None:
         """Queryable: ``handler(request) -> reply``; a BadMessage or ReplyError
         becomes an error reply ``{"error": text}``; the service keeps serving."""
-        self._declared.append(self.session.declare_queryable(self.key(rel), self.answer(rel, handler, schema)))
+        spec = self.graph.spec_for(rel)
+        if spec is not None and spec.pool:
+            self._declared.append(ClaimedQueryable(self.session, self.key(rel), self.answer(rel, handler, schema)))
+        else:
+            self._declared.append(self.session.declare_queryable(self.key(rel), self.answer(rel, handler, schema)))
 
     def answer(self, rel: str, handler: Callable[[dict], dict], schema: str | None = None,
                key: str | None = None) -> Callable[[zenoh.Query], None]:
@@ -373,14 +472,65 @@ class Node:
         # A pool (graph: pool = true) declares only its free replicas: a query
         # none of them took, or whose replica died under it, is asked again.
         deadline = time.monotonic() + timeout
+        payload = codec.encode(request)
         while True:
-            try:
-                return query(self.session, self.key(rel), request, max(0.1, deadline - time.monotonic()),
-                             reply_schema=reply_schema)
-            except NoReply:
-                if time.monotonic() + POOL_RETRY_S >= deadline or self.stopping.is_set():
-                    raise
-                time.sleep(POOL_RETRY_S)
+            reply = self._pooled_attempt(self.key(rel), payload, deadline, reply_schema)
+            if reply is not None:
+                return reply
+            if time.monotonic() + POOL_RETRY_S >= deadline:
+                raise NoReply(f"{self.key(rel)}: no reply within {timeout} s")
+            if self.stopping.is_set():
+                raise NoReply(f"{self.key(rel)}: no reply: stopping")
+            time.sleep(POOL_RETRY_S)
+
+    def _pooled_attempt(self, full_key: str, payload: bytes, deadline: float, reply_schema: str | None) -> dict | None:
+        """Ask a pool once: the validated reply, or None to ask again. The
+        claim token tells a query in a replica's hands from a lost one, so a
+        query is asked again when its replica dies even where Zenoh does not
+        end it (seen twice in CI: a query held by a SIGKILLed replica ran to
+        its timeout)."""
+        claim_id = uuid.uuid4().hex
+        inbox: queue.SimpleQueue = queue.SimpleQueue()
+        # history: the claim may reach the router before this subscription does
+        watcher = self.session.liveliness().declare_subscriber(
+            keys.claim(self.cell, claim_id), lambda s: inbox.put(("claim", s.kind == zenoh.SampleKind.PUT)),
+            history=True)
+        try:
+            self.session.get(full_key, payload=payload, attachment=claim_id.encode(),
+                             timeout=max(0.1, deadline - time.monotonic()),
+                             handler=zenoh.handlers.Callback(lambda r: inbox.put(("reply", r)),
+                                                             lambda: inbox.put(("final", None))))
+            sent, claimed, released, errors = time.monotonic(), False, None, []
+            while True:
+                now = time.monotonic()
+                give_up = deadline if claimed else min(deadline, sent + POOL_CLAIM_S)
+                if released is not None:
+                    give_up = min(give_up, released + POOL_RELEASE_GRACE_S)
+                if now >= give_up:
+                    if now < deadline:
+                        log.warning("%s: %s: asking again", full_key,
+                                    "its replica went away without answering" if claimed else
+                                    f"no replica claimed it within {POOL_CLAIM_S} s")
+                    return None
+                if self.stopping.is_set():
+                    return None
+                try:
+                    what, value = inbox.get(timeout=min(give_up - now, 0.5))
+                except queue.Empty:
+                    continue
+                if what == "claim":
+                    claimed = claimed or value
+                    released = None if value else now
+                elif what == "reply":
+                    msg = reply_value(value, reply_schema, errors)
+                    if msg is not None:
+                        return msg
+                elif errors:                # final, after error replies only
+                    raise QueryFailed(f"{full_key}: " + "; ".join(errors))
+                else:                       # final, no reply: nobody free, or its replica died and Zenoh said so
+                    return None
+        finally:
+            watcher.undeclare()
 
     def watch(self, service: str, on_change: Callable[[bool], None]) -> None:
         """Liveliness of another service: on_change(True/False), with history."""
@@ -434,23 +584,31 @@ class Node:
             pass
 
 
+def reply_value(reply: zenoh.Reply, reply_schema: str | None, errors: list[str]) -> dict | None:
+    """A reply's validated message, or None with the reason added to errors."""
+    if reply.ok is not None:
+        try:
+            msg = codec.decode(reply.ok.payload.to_bytes())
+            return messages.validate(reply_schema, msg) if reply_schema else msg
+        except BadMessage as exc:
+            errors.append(f"bad reply: {exc}")
+            return None
+    try:
+        errors.append(str(codec.decode(reply.err.payload.to_bytes()).get("error", "error")))
+    except (BadMessage, AttributeError):
+        errors.append(reply.err.payload.to_bytes().decode("utf-8", "replace"))
+    return None
+
+
 def query(session: zenoh.Session, full_key: str, request: dict, timeout: float, reply_schema: str | None = None) -> dict:
     """One query on a full key; returns the first valid reply."""
-    errors = []
+    errors: list[str] = []
     started = time.monotonic()
     replies = session.get(full_key, payload=codec.encode(request), timeout=timeout)
     for reply in replies:
-        if reply.ok is not None:
-            try:
-                msg = codec.decode(reply.ok.payload.to_bytes())
-                return messages.validate(reply_schema, msg) if reply_schema else msg
-            except BadMessage as exc:
-                errors.append(f"bad reply: {exc}")
-        else:
-            try:
-                errors.append(codec.decode(reply.err.payload.to_bytes()).get("error", "error"))
-            except BadMessage:
-                errors.append(reply.err.payload.to_bytes().decode("utf-8", "replace"))
+        msg = reply_value(reply, reply_schema, errors)
+        if msg is not None:
+            return msg
     if errors:
         raise QueryFailed(f"{full_key}: " + "; ".join(errors))
     if time.monotonic() - started < 0.9 * timeout:

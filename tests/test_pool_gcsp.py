@@ -7,6 +7,10 @@ again while no replica is free (gcsp/plan is a pooled key in the graph).
 - four cells' planning queries at once on two replicas: each query is
   answered once, by one replica, both replicas work, and killing the busy
   one mid-plan loses no query (the other takes it over);
+- the claim protocol: a query taken by something that neither claims nor
+  answers it, or whose claim goes without an answer (a replica dead while
+  Zenoh has not ended its query), is asked again and answered by a replica;
+  a claim that stays is waited for, not asked again;
 - (slow) four whole simulated cells on one router, sharing two replicas,
   one replica killed mid-run and restarted by the launcher: every cell's
   episode completes.
@@ -22,8 +26,8 @@ import zenoh
 
 from conftest import client_config, zquery
 from decompgrind.services.launcher.procset import ProcessSet
-from decompgrind.shared import codec, settings, workpiece
-from decompgrind.shared.runtime import Node
+from decompgrind.shared import codec, keys, runtime, settings, workpiece
+from decompgrind.shared.runtime import Node, QueryFailed
 
 import netns
 from netns import SHORT_EPISODE, Grind, JoinedSet
@@ -171,6 +175,101 @@ def test_no_free_replica_the_query_waits_for_one(router, start_service, zsession
             node.close()
     assert set(results) == {"cell0", "cell1"}
     assert all(np.asarray(r["planes"]).shape == (2, 3) for r in results.values())
+
+
+class Stray:
+    """A complete queryable on cell0's gcsp/plan that takes every query and
+    never ends it by itself: what a caller sees of a replica whose query Zenoh
+    did not end. ``claim``: it holds the query's claim token as a replica
+    would; ``release()`` drops the token (the replica died), ``answer(text)``
+    ends the query with an error reply."""
+
+    def __init__(self, session: zenoh.Session, claim: bool):
+        self.session, self.claim = session, claim
+        self.held: list[zenoh.Query] = []
+        self.tokens: list = []
+        self.took = threading.Event()
+        self.queryable = session.declare_queryable("grind/cell0/gcsp/plan", self._take, complete=True)
+
+    def _take(self, query: zenoh.Query) -> None:
+        if self.claim:
+            claim_id = query.attachment.to_bytes().decode()
+            self.tokens.append(self.session.liveliness().declare_token(keys.claim("cell0", claim_id)))
+        self.held.append(query)
+        self.took.set()
+
+    def withdraw(self) -> None:
+        self.queryable.undeclare()
+
+    def release(self) -> None:
+        for token in self.tokens:
+            token.undeclare()
+
+    def answer(self, text: str) -> None:
+        for query in self.held:
+            query.reply_err(codec.encode({"error": text}))
+            query.drop()
+
+
+def ask_in_background(node: Node, request: dict, timeout: float) -> tuple[threading.Thread, dict]:
+    out: dict = {}
+
+    def ask() -> None:
+        started = time.monotonic()
+        try:
+            out["reply"] = node.query("gcsp/plan", request, timeout=timeout)
+        except QueryFailed as exc:
+            out["error"] = exc
+        out["elapsed"] = time.monotonic() - started
+    thread = threading.Thread(target=ask)
+    thread.start()
+    return thread, out
+
+
+@pytest.mark.parametrize("claims", [False, True], ids=["never-claimed", "claim-gone"])
+def test_a_query_lost_in_a_replica_is_asked_again(router, start_service, zsession, request_e3, monkeypatch, claims):
+    """The query goes to something that never ends it: one that never claims
+    it (lost on its way), or one whose claim goes (it died, and Zenoh has not
+    ended the query). The caller asks again and a real replica answers, long
+    before the query's timeout."""
+    monkeypatch.setattr(runtime, "POOL_CLAIM_S", 2.0)
+    monkeypatch.setattr(runtime, "POOL_RELEASE_GRACE_S", 1.0)
+    stray = Stray(zsession, claim=claims)
+    node = caller(router, "cell0")
+    try:
+        thread, out = ask_in_background(node, {**request_e3, "seed": 0}, timeout=120)
+        assert stray.took.wait(30), "the stray queryable never got the query"
+        stray.withdraw()
+        if claims:
+            time.sleep(0.5)                 # the caller has seen the claim ...
+            stray.release()                 # ... and now sees it go, with no answer and no end
+        start_replicas(start_service, zsession, 1)
+        thread.join(120)
+    finally:
+        node.close()
+    assert "reply" in out, out
+    assert np.asarray(out["reply"]["planes"]).shape == (2, 3)
+    assert out["elapsed"] < 100, out["elapsed"]
+    assert len(stray.held) == 1
+
+
+def test_a_claimed_query_is_waited_for_not_asked_again(router, zsession, request_e3, monkeypatch):
+    """A replica that holds its claim past POOL_CLAIM_S (a long plan) is
+    waited for: its answer is the caller's, and nothing asks a second time."""
+    monkeypatch.setattr(runtime, "POOL_CLAIM_S", 1.0)
+    stray = Stray(zsession, claim=True)
+    node = caller(router, "cell0")
+    try:
+        thread, out = ask_in_background(node, {**request_e3, "seed": 0}, timeout=60)
+        assert stray.took.wait(30), "the stray queryable never got the query"
+        time.sleep(3 * runtime.POOL_CLAIM_S)
+        assert len(stray.held) == 1 and "elapsed" not in out
+        stray.answer("stray: planned too long")
+        thread.join(60)
+    finally:
+        node.close()
+    assert "planned too long" in str(out.get("error")), out
+    assert len(stray.held) == 1
 
 
 @pytest.mark.slow

@@ -345,18 +345,35 @@ def test_everyone_with_a_certificate_may_read(party):
     assert "from-controller" in payloads(reader.stop(), "sample")
 
 
-def test_rogue_cannot_fake_liveliness(party, certs, tls_router):
+def tokens_seen(certs: Path, tls_router: str, pattern: str) -> set[str]:
+    """The liveliness tokens on pattern, as a lab reader sees them."""
     import zenoh
     from decompgrind.shared import runtime, settings
+    cfg = settings.load("recorder", env={}, overrides=[
+        f'zenoh.config="{ZFILE["client"]}"', f'zenoh.connect=["{tls_router}"]', f'zenoh.certificates="{certs}"'])
+    with zenoh.open(runtime.zenoh_config(cfg, "sequencer")) as s:
+        return {str(r.ok.key_expr) for r in s.liveliness().get(pattern, timeout=2) if r.ok is not None}
+
+
+def test_rogue_cannot_fake_liveliness(party, certs, tls_router):
     real = party("controller", "controller", "--mode", "client", "--token", K["alive/controller"])
     rogue = party("rogue", "rogue", "--mode", "client", "--token", f"grind/{CELL}/alive/vision")
     real.wait_for("ready")
     rogue.wait_for("ready")
-    cfg = settings.load("recorder", env={}, overrides=[
-        f'zenoh.config="{ZFILE["client"]}"', f'zenoh.connect=["{tls_router}"]', f'zenoh.certificates="{certs}"'])
-    with zenoh.open(runtime.zenoh_config(cfg, "sequencer")) as s:
-        seen = {str(r.ok.key_expr) for r in s.liveliness().get(f"grind/{CELL}/alive/*", timeout=2) if r.ok is not None}
+    seen = tokens_seen(certs, tls_router, f"grind/{CELL}/alive/*")
     assert seen == {f"grind/{CELL}/alive/router", K["alive/controller"]}, seen
+
+
+def test_only_a_pooled_service_may_claim_queries(party, certs, tls_router):
+    """gcsp serves the pooled gcsp/plan and claims the queries it takes
+    (shared/runtime.py, ClaimedQueryable); a claim by anyone else could hold a
+    planning query that nobody is working on."""
+    from decompgrind.shared import keys
+    claims = {who: keys.claim(CELL, digit * 32) for who, digit in (("gcsp", "a"), ("vision", "b"), ("rogue", "c"))}
+    parties = [party(who, who, "--mode", "client", "--token", claim) for who, claim in claims.items()]
+    for p in parties:
+        p.wait_for("ready")
+    assert tokens_seen(certs, tls_router, f"grind/{CELL}/claim/*") == {claims["gcsp"]}
 
 
 def arms_service(name: str, certs: Path, endpoint: str, log: Path) -> subprocess.Popen:

@@ -8,10 +8,15 @@ query goes to one free replica; a busy one has withdrawn its declaration.
 When no replica is free nothing matches: the query ends at once without a
 reply, and the caller's ``Node.query`` asks again every
 ``runtime.POOL_RETRY_S`` (the graph marks ``gcsp/plan`` with
-``pool = true``). The same retry covers a replica that dies under a query:
-Zenoh ends that query without a reply and the next free replica takes it.
-A query that races a replica's withdrawal (both were sent before the
-withdrawal reached the router) waits for that replica's current plan.
+``pool = true``). A query that races a replica's withdrawal (both were sent
+before the withdrawal reached the router) waits for that replica's current
+plan.
+
+A pooled query carries a claim id as its attachment; the replica that takes
+it holds the liveliness token ``claim/<id>`` of the asking cell until it has
+answered. The caller asks again when the token goes without an answer (the
+replica died: its tokens go with its session, whether or not Zenoh ends the
+query) or when no replica claimed the query within ``runtime.POOL_CLAIM_S``.
 
 Each replica also holds the liveliness token ``alive/gcsp`` of the cells it
 serves: the router merges equal tokens, so a cell's watchers see the pool
@@ -20,7 +25,6 @@ alive while any replica is (docs/reliability.md, "Planner pool").
 from __future__ import annotations
 
 import os
-import queue
 import socket
 import threading
 from typing import Callable
@@ -28,7 +32,7 @@ from typing import Callable
 import zenoh
 
 from decompgrind.shared import codec, keys
-from decompgrind.shared.runtime import QOS, Node, UndeclaredKey
+from decompgrind.shared.runtime import QOS, ClaimedQueryable, Node, UndeclaredKey
 
 
 def cell_of(key: str) -> str:
@@ -37,63 +41,6 @@ def cell_of(key: str) -> str:
     if len(parts) < 3 or parts[0] != keys.PREFIX:
         raise ValueError(f"{key!r} is not a cell key")
     return parts[1]
-
-
-class IdleQueryable:
-    """A complete queryable on ``key`` that is declared only while none of its
-    queries is waiting or being handled. ``callback(query)`` runs on a worker
-    thread, one query at a time, so that Zenoh's own thread stays free (the
-    replica still answers its status while it plans)."""
-
-    def __init__(self, session: zenoh.Session, key: str, callback: Callable[[zenoh.Query], None]):
-        self.session, self.key, self.callback = session, key, callback
-        self._lock = threading.Lock()
-        self._queue: queue.SimpleQueue[zenoh.Query | None] = queue.SimpleQueue()
-        self._active = 0
-        self._closed = False
-        self._queryable = None
-        self.taken = 0
-        self._worker = threading.Thread(target=self._work, daemon=True, name="pool-worker")
-        self._worker.start()
-        with self._lock:
-            self._offer()
-
-    def _offer(self) -> None:
-        if self._queryable is None and not self._closed:
-            self._queryable = self.session.declare_queryable(self.key, self._on_query, complete=True)
-
-    def _withdraw(self) -> None:
-        if self._queryable is not None:
-            self._queryable.undeclare()
-            self._queryable = None
-
-    def _on_query(self, query: zenoh.Query) -> None:
-        with self._lock:
-            self._active += 1
-            self.taken += 1
-            self._withdraw()
-        self._queue.put(query)
-
-    def _work(self) -> None:
-        while (query := self._queue.get()) is not None:
-            try:
-                self.callback(query)
-            finally:
-                query.drop()                # the final reply: the caller stops waiting
-                with self._lock:
-                    self._active -= 1
-                    if self._active == 0:
-                        self._offer()
-
-    @property
-    def busy(self) -> bool:
-        return self._active > 0
-
-    def undeclare(self) -> None:
-        with self._lock:
-            self._closed = True
-            self._withdraw()
-        self._queue.put(None)
 
 
 class Replica:
@@ -115,7 +62,7 @@ class Replica:
                 answer(query)
             finally:
                 self._current.cell = None
-        self.queryable = IdleQueryable(node.session, keys.key(cells, rel), on_query)
+        self.queryable = ClaimedQueryable(node.session, keys.key(cells, rel), on_query, idle_only=True)
         self._token = None
 
     def announce(self) -> None:
@@ -136,7 +83,8 @@ class Replica:
                               **QOS[spec.qos if spec else "event"])
 
     def status(self) -> dict:
-        return {"pool": self.cells, "replica": self.name, "taken": self.queryable.taken, "busy": self.queryable.busy}
+        return {"pool": self.cells, "replica": self.name, "taken": self.queryable.taken, "busy": self.queryable.busy,
+                "bad_claims": self.queryable.bad_claims}
 
     def close(self) -> None:
         self.queryable.undeclare()

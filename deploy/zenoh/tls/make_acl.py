@@ -63,6 +63,10 @@ def rules_and_policies(g: graph.Graph) -> tuple[list[tuple[str, list[dict]]], li
                           "key_exprs": _keys(spec.publishes)})
         rules.append({"id": f"{name}-serve", "flows": ["ingress"], "messages": ["declare_queryable", "reply"],
                       "key_exprs": _keys(served)})
+        if any(getattr(g.spec_for(k), "pool", False) for p in spec.serves for k in graph.expand(p)):
+            # it claims the pooled queries it takes (shared/runtime.py, ClaimedQueryable)
+            rules.append({"id": f"{name}-claim", "flows": ["ingress"], "messages": ["liveliness_token"],
+                          "key_exprs": [f"{ANY_CELL}/claim/*"]})
         if spec.queries:
             rules.append({"id": f"{name}-query", "flows": ["ingress"], "messages": ["query"],
                           "key_exprs": _keys(spec.queries)})
