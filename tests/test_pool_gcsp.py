@@ -17,6 +17,7 @@ again while no replica is free (gcsp/plan is a pooled key in the graph).
 """
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 
@@ -211,7 +212,12 @@ class Stray:
             query.drop()
 
 
-def ask_in_background(node: Node, request: dict, timeout: float) -> tuple[threading.Thread, dict]:
+@contextlib.contextmanager
+def asking_a_stray(router: str, zsession: zenoh.Session, request: dict, claim: bool, timeout: float):
+    """cell0's pooled plan query, in a thread, taken by a Stray: yields
+    (stray, thread, out), out getting reply or error and elapsed."""
+    stray = Stray(zsession, claim=claim)
+    node = caller(router, "cell0")
     out: dict = {}
 
     def ask() -> None:
@@ -222,8 +228,12 @@ def ask_in_background(node: Node, request: dict, timeout: float) -> tuple[thread
             out["error"] = exc
         out["elapsed"] = time.monotonic() - started
     thread = threading.Thread(target=ask)
-    thread.start()
-    return thread, out
+    try:
+        thread.start()
+        assert stray.took.wait(30), "the stray queryable never got the query"
+        yield stray, thread, out
+    finally:
+        node.close()
 
 
 @pytest.mark.parametrize("claims", [False, True], ids=["never-claimed", "claim-gone"])
@@ -234,19 +244,13 @@ def test_a_query_lost_in_a_replica_is_asked_again(router, start_service, zsessio
     before the query's timeout."""
     monkeypatch.setattr(runtime, "POOL_CLAIM_S", 2.0)
     monkeypatch.setattr(runtime, "POOL_RELEASE_GRACE_S", 1.0)
-    stray = Stray(zsession, claim=claims)
-    node = caller(router, "cell0")
-    try:
-        thread, out = ask_in_background(node, {**request_e3, "seed": 0}, timeout=120)
-        assert stray.took.wait(30), "the stray queryable never got the query"
+    with asking_a_stray(router, zsession, {**request_e3, "seed": 0}, claims, timeout=120) as (stray, thread, out):
         stray.withdraw()
         if claims:
             time.sleep(0.5)                 # the caller has seen the claim ...
             stray.release()                 # ... and now sees it go, with no answer and no end
         start_replicas(start_service, zsession, 1)
         thread.join(120)
-    finally:
-        node.close()
     assert "reply" in out, out
     assert np.asarray(out["reply"]["planes"]).shape == (2, 3)
     assert out["elapsed"] < 100, out["elapsed"]
@@ -257,17 +261,11 @@ def test_a_claimed_query_is_waited_for_not_asked_again(router, zsession, request
     """A replica that holds its claim past POOL_CLAIM_S (a long plan) is
     waited for: its answer is the caller's, and nothing asks a second time."""
     monkeypatch.setattr(runtime, "POOL_CLAIM_S", 1.0)
-    stray = Stray(zsession, claim=True)
-    node = caller(router, "cell0")
-    try:
-        thread, out = ask_in_background(node, {**request_e3, "seed": 0}, timeout=60)
-        assert stray.took.wait(30), "the stray queryable never got the query"
+    with asking_a_stray(router, zsession, {**request_e3, "seed": 0}, True, timeout=60) as (stray, thread, out):
         time.sleep(3 * runtime.POOL_CLAIM_S)
         assert len(stray.held) == 1 and "elapsed" not in out
         stray.answer("stray: planned too long")
         thread.join(60)
-    finally:
-        node.close()
     assert "planned too long" in str(out.get("error")), out
     assert len(stray.held) == 1
 
