@@ -46,7 +46,9 @@ def open_when_up(endpoint: str, timeout: float = 60.0) -> zenoh.Session:
 @pytest.fixture
 def up_set(tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    proc = subprocess.Popen([str(BIN), "up", "--sim", "--endpoint", endpoint, "--log-dir", str(tmp_path / "logs")],
+    # the recorder writes under the test's folder, not the checkout's recordings/
+    proc = subprocess.Popen([str(BIN), "up", "--sim", "--endpoint", endpoint, "--log-dir", str(tmp_path / "logs"),
+                             "--set", f'recorder.dir="{tmp_path / "recordings"}"'],
                             cwd=REPO, stdout=open(tmp_path / "up.log", "wb"), stderr=subprocess.STDOUT)
     yield endpoint, proc, tmp_path
     if proc.poll() is None:
@@ -87,6 +89,8 @@ def test_up_sim_runs_every_service_at_1khz_and_stops_cleanly(up_set):
     while _pids_with(endpoint) and time.monotonic() < deadline:
         time.sleep(0.1)
     assert not _pids_with(endpoint), "orphans left behind"
+    # the recorder of the set recorded the cell where it was told to
+    assert list((tmp / "recordings").glob("cell0_*.mcap")), (tmp / "up.log").read_text()[-3000:]
 
 
 def test_services_stop_when_their_launcher_is_killed(up_set):

@@ -22,14 +22,17 @@ from decompgrind.shared.settings import REPO_ROOT
 
 from . import methods
 from .assets import AssetError, Assets
+from .experiment import EXPERIMENT_TRAINING
 from .report import episode_lines, json_ready, progress_printer
 from .runner import Cell, RunFailed, lcfa_model_override
 
 
-# The demo trains the paper's 4 x 512 LSTM on the paper's demonstrations, with
-# fewer epochs than the experiment so that the whole demo fits in minutes on
-# two cores (docs/results.md has the measurement).
-DEMO_TRAINING = ["--epochs", "20", "--phases", "2", "--patience", "8"]
+# The demo trains the paper's 4 x 512 LSTM on the paper's demonstrations with
+# the experiment's recipe. With the 20 epochs it once used (docs/results.md,
+# "The demo"), the policy's first setpoint of a segment could lie 22 mm ahead
+# of the follower, which lunged into the belt: 8 force-limit stops on WP-E1.
+# 40 epochs cost about 30 s more.
+DEMO_TRAINING = EXPERIMENT_TRAINING
 
 
 def _common(parser: argparse.ArgumentParser) -> None:
