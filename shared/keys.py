@@ -26,6 +26,14 @@ def relative(cell: str, absolute: str) -> str:
     return absolute[len(head):]
 
 
+def cell_of(absolute: str) -> str:
+    """The cell of a full key grind/<cell>/..."""
+    parts = str(absolute).split("/")
+    if len(parts) < 3 or parts[0] != PREFIX:
+        raise ValueError(f"{absolute!r} is not a cell key")
+    return check_cell(parts[1])
+
+
 def alive(cell: str, service: str) -> str:
     return key(cell, f"alive/{service}")
 

@@ -127,10 +127,7 @@ class ClaimedQueryable:
         if query.attachment is None:
             return None             # not a pooled Node.query (the zenoh CLI, say): nothing to claim
         try:
-            parts = str(query.key_expr).split("/")
-            if len(parts) < 3 or parts[0] != keys.PREFIX:
-                raise ValueError(f"{query.key_expr} is not a cell key")
-            claim_key = keys.claim(keys.check_cell(parts[1]), query.attachment.to_bytes().decode("ascii"))
+            claim_key = keys.claim(keys.cell_of(query.key_expr), query.attachment.to_bytes().decode("ascii"))
         except (ValueError, UnicodeDecodeError) as exc:
             self.bad_claims += 1
             log.warning("%s: query with a bad claim id, answered without a claim: %s", self.key, exc)

@@ -35,14 +35,6 @@ from decompgrind.shared import codec, keys
 from decompgrind.shared.runtime import QOS, ClaimedQueryable, Node, UndeclaredKey
 
 
-def cell_of(key: str) -> str:
-    """The cell of a full key grind/<cell>/..."""
-    parts = str(key).split("/")
-    if len(parts) < 3 or parts[0] != keys.PREFIX:
-        raise ValueError(f"{key!r} is not a cell key")
-    return parts[1]
-
-
 class Replica:
     """One replica of the pool: the idle-only queryable for ``rel`` on the
     served cells, their liveliness token, and publishing on the cell of the
@@ -57,7 +49,10 @@ class Replica:
         answer = node.answer(rel, handler, key=keys.key(cells, rel))
 
         def on_query(query: zenoh.Query) -> None:
-            self._current.cell = cell_of(query.key_expr)
+            try:
+                self._current.cell = keys.cell_of(query.key_expr)
+            except ValueError:          # a wildcard query (zenoh get grind/*/...): publish on our own cell
+                self._current.cell = None
             try:
                 answer(query)
             finally:
