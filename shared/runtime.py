@@ -89,18 +89,20 @@ class ClaimedQueryable:
     free (the service still answers its status while it works), and a query
     waiting its turn is claimed already. ``idle_only``: declared (as a
     *complete* queryable) only while no query is waiting or in hand, so that
-    Zenoh sends each query to a free replica of a pool (services/gcsp/pool.py)."""
+    Zenoh sends each query to a free replica of a pool (services/gcsp/pool.py).
+    A bad claim id goes to ``on_bad_claim(reason)`` (the node counts it as a
+    rejection) and the query is answered without a claim."""
 
     def __init__(self, session: zenoh.Session, key: str, callback: Callable[[zenoh.Query], None],
-                 idle_only: bool = False):
+                 on_bad_claim: Callable[[str], None], idle_only: bool = False):
         self.session, self.key, self.callback, self.idle_only = session, key, callback, idle_only
+        self.on_bad_claim = on_bad_claim
         self._lock = threading.Lock()
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self._active = 0
         self._closed = False
         self._queryable = None
         self.taken = 0
-        self.bad_claims = 0
         self._worker = threading.Thread(target=self._work, daemon=True, name="claimed-worker")
         self._worker.start()
         with self._lock:
@@ -129,8 +131,7 @@ class ClaimedQueryable:
         try:
             claim_key = keys.claim(keys.cell_of(query.key_expr), query.attachment.to_bytes().decode("ascii"))
         except (ValueError, UnicodeDecodeError) as exc:
-            self.bad_claims += 1
-            log.warning("%s: query with a bad claim id, answered without a claim: %s", self.key, exc)
+            self.on_bad_claim(f"bad claim id, answered without a claim: {exc}")
             return None
         return self.session.liveliness().declare_token(claim_key)
 
@@ -422,7 +423,8 @@ class Node:
         becomes an error reply ``{"error": text}``; the service keeps serving."""
         spec = self.graph.spec_for(rel)
         if spec is not None and spec.pool:
-            self._declared.append(ClaimedQueryable(self.session, self.key(rel), self.answer(rel, handler, schema)))
+            self._declared.append(ClaimedQueryable(self.session, self.key(rel), self.answer(rel, handler, schema),
+                                                   lambda reason: self.reject(rel, reason)))
         else:
             self._declared.append(self.session.declare_queryable(self.key(rel), self.answer(rel, handler, schema)))
 

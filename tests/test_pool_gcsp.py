@@ -270,6 +270,30 @@ def test_a_claimed_query_is_waited_for_not_asked_again(router, zsession, request
     assert len(stray.held) == 1
 
 
+def test_a_single_gcsp_claims_and_counts_a_bad_claim(router, start_service, zsession, request_e3):
+    """The single (non-pool) gcsp serves the pooled gcsp/plan through the same
+    ClaimedQueryable: a good claim id is claimed while it plans; a bad one is
+    answered anyway, without a claim, and counted as a rejection."""
+    start_service("gcsp", *[a for item in SMALL_PLANNER for a in ("--set", item)])
+    seen: list[str] = []
+    watcher = zsession.liveliness().declare_subscriber(
+        "grind/cell0/claim/*", lambda s: seen.append(f"{s.kind}:{s.key_expr}"))
+    try:
+        good = "ab" * 16
+        for claim_id in (good, "not-a-claim/**"):
+            replies = list(zsession.get("grind/cell0/gcsp/plan", payload=codec.encode({**request_e3, "seed": 0}),
+                                        attachment=claim_id.encode(), timeout=120))
+            assert [r.ok is not None for r in replies] == [True], replies
+        time.sleep(0.5)
+        status = zquery(zsession, "grind/cell0/gcsp/status")
+    finally:
+        watcher.undeclare()
+    assert seen == [f"{zenoh.SampleKind.PUT}:{keys.claim('cell0', good)}",
+                    f"{zenoh.SampleKind.DELETE}:{keys.claim('cell0', good)}"], seen
+    assert status["rejected"] == {"gcsp/plan": 1}, status
+    assert "bad claim id" in status["last_rejection"]["gcsp/plan"], status
+
+
 @pytest.mark.slow
 def test_four_cells_share_two_replicas_and_survive_losing_one(tmp_path):
     """Four simulated cells (simhw, controller, vision, sequencer each) on one

@@ -57,7 +57,8 @@ class Replica:
                 answer(query)
             finally:
                 self._current.cell = None
-        self.queryable = ClaimedQueryable(node.session, keys.key(cells, rel), on_query, idle_only=True)
+        self.queryable = ClaimedQueryable(node.session, keys.key(cells, rel), on_query,
+                                          lambda reason: node.reject(rel, reason), idle_only=True)
         self._token = None
 
     def announce(self) -> None:
@@ -78,8 +79,7 @@ class Replica:
                               **QOS[spec.qos if spec else "event"])
 
     def status(self) -> dict:
-        return {"pool": self.cells, "replica": self.name, "taken": self.queryable.taken, "busy": self.queryable.busy,
-                "bad_claims": self.queryable.bad_claims}
+        return {"pool": self.cells, "replica": self.name, "taken": self.queryable.taken, "busy": self.queryable.busy}
 
     def close(self) -> None:
         self.queryable.undeclare()
