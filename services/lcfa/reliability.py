@@ -88,6 +88,8 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--out", default=str(REPO_ROOT / "results" / "lcfa_reliability.md"),
                         help="the table (markdown; a .json beside it holds every figure)")
     parser.add_argument("--json", action="store_true", help="print the rows as one JSON object")
+    from decompgrind.services.engine.engine import add_engine_arg
+    add_engine_arg(parser)   # where demonstrations are collected and policies judged
     args = parser.parse_args(argv)
     from decompgrind.services.sequencer.assets import AssetError, Assets
     from .model import CheckpointError, read_evaluation
@@ -105,7 +107,8 @@ def main(argv: list[str]) -> int:
     out = Path(args.out)
     for seed in seeds:
         started = time.monotonic()
-        assets = Assets(Path(args.models), train_args=[*extra, "--seed", str(seed)], log=say)
+        assets = Assets(Path(args.models), train_args=[*extra, "--seed", str(seed)], log=say,
+                        engine=args.engine)
         try:
             model = assets.model("wp-t")
             info = json.loads(model.with_suffix(".json").read_text())

@@ -36,6 +36,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="skip the closed-loop evaluation (decompgrind eval) that selects the checkpoint")
     parser.add_argument("--eval-workpieces", help="parts of the closed-loop evaluation (default: the training "
                         "set's parts and WP-S1..S5)")
+    parser.add_argument("--eval-engine", choices=("bus", "inprocess"), default="bus",
+                        help="where the closed-loop evaluation runs: the lockstep process set over Zenoh (default) "
+                             "or the in-process engine (identical figures, docs/engine.md; faster)")
     parser.add_argument("--json", action="store_true", help="print the result as one JSON object")
     parser.add_argument("--quiet", action="store_true", help="no per-epoch progress")
     add_settings_args(parser)

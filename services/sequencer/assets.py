@@ -133,7 +133,7 @@ class Assets:
     def provenance(self, training_set: str) -> dict:
         """What decides a cached policy: the set, the recipe, the training
         settings in force and the demonstrations (by content)."""
-        from decompgrind.services.lcfa.model import sha256_file
+        from decompgrind.shared.provenance import sha256_file
         from decompgrind.shared import settings as settings_mod
         files = []
         for workpiece, kind in SOURCES[training_set]:
@@ -272,6 +272,8 @@ class Assets:
             cmd.append("--resume")   # an interrupted training of this very policy goes on where it stopped
         if training_set != "wp-t" and "--eval-workpieces" not in cmd:
             cmd += ["--no-eval"]     # the closed-loop check is RQ2's single-plane protocol: the WP-T policy's job
+        else:
+            cmd += ["--eval-engine", self.engine]   # where it is judged; not part of the provenance (same figures)
         for f in files:
             cmd += ["--recordings", str(f)]
         self.log(f"[train {training_set}] {' '.join(cmd[1:])}")
