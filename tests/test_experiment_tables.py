@@ -180,8 +180,8 @@ def test_stored_runs_made_with_another_policy_are_rerun(tmp_path):
 def test_seeds_split_a_study_over_streams(tmp_path):
     from decompgrind.services.sequencer.experiment import STUDIES, Experiment, main
     exp = Experiment(out=tmp_path, assets=None, reps=3, only_methods=("proposed-wpe",), only_seeds=(1, 2))
-    assert exp.plan(STUDIES["rq4"]) == [("proposed-wpe", "WP-E2", 1), ("proposed-wpe", "WP-E2", 2)]
-    assert [s for _, _, s in Experiment(out=tmp_path, assets=None, reps=2,
+    assert exp.plan(STUDIES["rq4"]) == [("proposed-wpe", "WP-E2", 1, None), ("proposed-wpe", "WP-E2", 2, None)]
+    assert [s for _, _, s, _t in Experiment(out=tmp_path, assets=None, reps=2,
                                         only_methods=("proposed-wpe",)).plan(STUDIES["rq4"])] == [0, 1]
     for bad in ("3", "x", "-1"):       # outside 0..reps-1, or not a number: refused before anything runs
         with pytest.raises(SystemExit) as stop:
@@ -190,12 +190,32 @@ def test_seeds_split_a_study_over_streams(tmp_path):
     assert not (tmp_path / "out").exists()
 
 
-def test_train_seed_reaches_every_policy_training():
-    """--train-seed (like --epochs) goes into the `decompgrind train` arguments
-    of every policy the experiment trains, after the recipe so that it wins."""
-    import argparse
-    from decompgrind.services.sequencer.experiment import EXPERIMENT_TRAINING, training_args
-    plain = argparse.Namespace(hidden=None, layers=None, epochs=None, patience=None, train_seed=None)
-    assert training_args(plain) == EXPERIMENT_TRAINING
-    seeded = argparse.Namespace(hidden=None, layers=None, epochs=150, patience=None, train_seed=2)
-    assert training_args(seeded) == EXPERIMENT_TRAINING + ["--epochs", "150", "--seed", "2"]
+def test_training_seeds_give_each_learned_method_one_policy_per_seed(tmp_path, monkeypatch):
+    """--train-seeds: a learned method runs every episode seed with each
+    training seed's policy (its own file, its own stored runs); a method
+    without a policy runs once; a cell reports the spread between policies."""
+    from decompgrind.services.sequencer.assets import Assets
+    from decompgrind.services.sequencer.experiment import Experiment, cell_figures, run_stem
+    # the provenance without demonstrations on disk: the set and the recipe decide the file
+    monkeypatch.setattr(Assets, "provenance", lambda self, ts: {"set": ts, "recipe": self.recipe(ts)})
+    assets = Assets(tmp_path / "models", train_args=["--epochs", "150"])
+    exp = Experiment(out=tmp_path, assets=assets, reps=2, train_seeds=(0, 1, 2),
+                     only_methods=("proposed", "csp-hyb"), only_workpieces=("WP-E1",))
+    plan = exp.plan(STUDIES["rq1"])
+    assert sorted(k for k in plan if k[0] == "csp-hyb") == [("csp-hyb", "WP-E1", 0, None), ("csp-hyb", "WP-E1", 1, None)]
+    assert sorted(k[2:] for k in plan if k[0] == "proposed") == [(s, t) for s in (0, 1) for t in (0, 1, 2)]
+    seeded = exp.assets_for(2)
+    assert seeded.train_args == ["--epochs", "150", "--seed", "2"] and assets.train_args == ["--epochs", "150"]
+    assert len({exp.assets_for(t).model_path("wp-t") for t in (0, 1, 2)}) == 3     # three policies, three files
+    assert exp.run_file("rq1", "proposed", "WP-E1", 1, 2).name == "proposed__WP-E1__s1__t2.json"
+    assert run_stem("csp-hyb", "WP-E1", 0) == "csp-hyb__WP-E1__s0"
+    # policy 0 slow, policy 1 fast: the pooled std hides which; the policies' spread says it
+    runs = [{**run("proposed", "WP-S2", s, 200.0 + 100.0 * (t == 0) + s, protocol="single"), "train_seed": t}
+            for t in (0, 1) for s in (0, 1)]
+    c = cell_figures(runs, "single")
+    assert c["policies"] == [0, 1] and c["policy_time_means"] == [300.5, 200.5]
+    assert c["time_policy_std"] == pytest.approx(50.0)
+    assert "policies" not in cell_figures(runs[:2], "single")     # one policy: no between-policy figure
+    table = tables_for(STUDIES["rq2"], runs, tmp_path, None)
+    assert "250.5 +- 50.0 [pol sd 50.0 over 2]" in (tmp_path / "table_simple_grinding.md").read_text()
+    assert table["cells"]["proposed"]["WP-S2"]["n"] == 4

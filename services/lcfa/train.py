@@ -312,6 +312,9 @@ def select_by_closed_loop(out_path: Path, result: TrainResult, ds: Dataset, sett
     label, path, evaluation = tried[-1]
     if path != out_path:
         path.replace(out_path) if evaluation["passed"] else path.unlink()
+    for _label, other in candidates:      # a candidate never tried (the first passed) is not kept either
+        if other != out_path:
+            other.unlink(missing_ok=True)
     if not evaluation["passed"]:
         label, path, evaluation = tried[0]
         print("decompgrind train: no checkpoint passed the closed-loop evaluation; "
@@ -435,8 +438,10 @@ def run(args: argparse.Namespace) -> int:
     if not args.no_eval:
         evaluation, model_id, code = select_by_closed_loop(out_path, result, ds, settings_used, training,
                                                             args.eval_workpieces, args.quiet, args.eval_engine)
-        if code:
+        if code == 1:
             return code
+    else:
+        code = 0
     state_path.unlink(missing_ok=True)     # finished: nothing to resume
     out = {"model_id": model_id, "out": str(args.out), "architecture": asdict(arch), **training,
            "evaluation": None if evaluation is None else {k: evaluation[k] for k in ("passed", "summary", "runs",
@@ -451,4 +456,4 @@ def run(args: argparse.Namespace) -> int:
               f"({out['val_vs_mean']:.0f}x below the mean predictor's {result.baselines['mean']:.4f}, "
               f"{out['val_vs_mirror']:.1f}x below the bilateral mirror's {result.baselines['mirror']:.4f}, "
               f"{out['val_vs_skip']:.1f}x below the skip alone's {result.baselines['skip']:.4f})")
-    return 0
+    return code     # 3: trained and saved, but no checkpoint passed the closed-loop evaluation

@@ -34,6 +34,7 @@ next to it.
 """
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
 import subprocess
@@ -122,6 +123,13 @@ class Assets:
         self.log = log
         self.log_dir = log_dir
         self.tag = tag              # models trained with other arguments get their own files
+
+    def with_train_args(self, extra: list[str]) -> "Assets":
+        """The same assets, their policies trained with ``extra`` after the
+        recipe (e.g. another --seed): other provenance, other files."""
+        other = copy.copy(self)
+        other.train_args = [*self.train_args, *extra]
+        return other
 
     # -- paths
     def recipe(self, training_set: str) -> list[str]:

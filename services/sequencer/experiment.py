@@ -111,6 +111,19 @@ def mean_std(values: list[float]) -> tuple[float, float]:
     return float(arr.mean()), float(arr.std())
 
 
+def run_stem(method: str, workpiece: str, seed: int, train_seed: int | None = None) -> str:
+    """A stored run's file name: the episode seed, and the training seed of
+    the policy it ran (learned methods)."""
+    return f"{method}__{workpiece}__s{seed}" + ("" if train_seed is None else f"__t{train_seed}")
+
+
+def between_policies(values: list[float]) -> float:
+    """The spread (std) of per-policy means; NaN when any policy has none
+    (a '-' cell), so a spread is never computed over the lucky policies only."""
+    arr = np.asarray(values, dtype=float)
+    return float(arr.std()) if len(arr) > 1 and np.isfinite(arr).all() else math.nan
+
+
 def fmt_ms(m: float, s: float, digits: int = 1) -> str:
     return "-" if not math.isfinite(m) else f"{m:.{digits}f} +- {s:.{digits}f}"
 
@@ -151,7 +164,16 @@ def cell_figures(runs: list[dict], protocol: str, needs_target: bool = False) ->
         times = []
     t_m, t_s = mean_std(times)
     e_m, e_s = mean_std([r.get("final_error") for r in runs])
-    return {"n": len(runs), "time_mean": t_m, "time_std": t_s,
+    policies = sorted({r["train_seed"] for r in runs if r.get("train_seed") is not None})
+    spread: dict = {}
+    if len(policies) > 1:
+        # the training seed's share of the spread: the std of each policy's own mean over the episode seeds
+        per = [cell_figures([r for r in runs if r.get("train_seed") == t], protocol, needs_target) for t in policies]
+        spread = {"policies": policies, "policy_time_means": [c["time_mean"] for c in per],
+                  "policy_error_means": [c["error_mean"] for c in per],
+                  "time_policy_std": between_policies([c["time_mean"] for c in per]),
+                  "error_policy_std": between_policies([c["error_mean"] for c in per])}
+    return {**spread, "n": len(runs), "time_mean": t_m, "time_std": t_s,
             "in_limit_pct": 100.0 * mean_std([r["in_limit_segment_ratio"] for r in runs])[0],
             "in_limit_samples_pct": 100.0 * mean_std([r["in_limit_sample_ratio"] for r in runs])[0],
             # older runs lack it: None, not a made-up figure
@@ -180,22 +202,39 @@ class Experiment:
     force: bool = False             # run policies whose stored closed-loop evaluation failed
     engine: str = "bus"             # bus: a process set over Zenoh; inprocess: services/engine
     jobs: int = 1                   # in-process engines running episodes side by side
+    # One policy per training seed and training set: a learned method runs on
+    # every episode seed with each (None: one policy, lcfa's default seed).
+    train_seeds: tuple[int | None, ...] = (None,)
+    _assets: dict = field(default_factory=dict)
 
     def runs_dir(self, rq: str) -> Path:
         return self.out / "runs" / rq
 
-    def run_file(self, rq: str, method: str, workpiece: str, seed: int) -> Path:
-        return self.runs_dir(rq) / f"{method}__{workpiece}__s{seed}.json"
+    def run_file(self, rq: str, method: str, workpiece: str, seed: int, train_seed: int | None = None) -> Path:
+        return self.runs_dir(rq) / f"{run_stem(method, workpiece, seed, train_seed)}.json"
+
+    def assets_for(self, train_seed: int | None) -> Assets:
+        """The assets whose policies are trained with this seed (the one
+        recipe plus `--seed`; their files differ by provenance)."""
+        if train_seed is None or self.assets is None:
+            return self.assets
+        if train_seed not in self._assets:
+            self._assets[train_seed] = self.assets.with_train_args(["--seed", str(train_seed)])
+        return self._assets[train_seed]
 
     def load_runs(self, rq: str) -> list[dict]:
         d = self.runs_dir(rq)
         return [json.loads(p.read_text()) for p in sorted(d.glob("*.json"))] if d.exists() else []
 
-    def plan(self, study: Study) -> list[tuple[str, str, int]]:
+    def plan(self, study: Study) -> list[tuple[str, str, int, int | None]]:
+        """(method, workpiece, episode seed, training seed: None for a method without a policy)."""
         ms = [m for m in study.methods if not self.only_methods or m in self.only_methods]
         ws = [w for w in study.workpieces if not self.only_workpieces or w in self.only_workpieces]
         seeds = [s for s in range(self.reps) if not self.only_seeds or s in self.only_seeds]
-        return [(m, w, seed) for m in ms for w in ws for seed in seeds]
+        return [(m, w, seed, t) for m in ms for w in ws for t in self.policy_seeds(m) for seed in seeds]
+
+    def policy_seeds(self, method: str) -> tuple[int | None, ...]:
+        return self.train_seeds if methods.get(method).needs_policy else (None,)
 
     def targets(self) -> dict[str, float]:
         """RQ3's target error per workpiece, from RQ1's Proposed runs (run them
@@ -204,21 +243,22 @@ class Experiment:
         needed = [w for w in WP_E if not any(r["workpiece"] == w for r in have)]
         if needed and not self.tables_only:
             self.say(f"[rq3] RQ1's Proposed runs are needed for the target error: running them on {', '.join(needed)}")
-            self.execute(STUDIES["rq1"], [(m, w, s) for m, w, s in self.plan(STUDIES["rq1"])
-                                          if m == "proposed" and w in needed])
+            self.execute(STUDIES["rq1"], [key for key in self.plan(STUDIES["rq1"])
+                                          if key[0] == "proposed" and key[1] in needed])
             have = [r for r in self.load_runs("rq1") if r["method"] == "proposed"]
         return {w: rq3_target([r for r in have if r["workpiece"] == w]) for w in WP_E
                 if any(r["workpiece"] == w for r in have)}
 
-    def model_id(self, method: str) -> str | None:
+    def model_id(self, method: str, train_seed: int | None = None) -> str | None:
         """The id of the policy the method would run now (None: no policy,
         or none trained yet)."""
         m = methods.get(method)
-        if not m.needs_policy or self.assets is None:
+        assets = self.assets_for(train_seed)
+        if not m.needs_policy or assets is None:
             return None
-        if not self.assets.collected(m.model):
+        if not assets.collected(m.model):
             return None
-        info = self.assets.model_path(m.model).with_suffix(".json")
+        info = assets.model_path(m.model).with_suffix(".json")
         return json.loads(info.read_text()).get("model_id") if info.exists() else None
 
     def stale(self, run: dict, targets: dict[str, float] | None) -> str | None:
@@ -226,7 +266,7 @@ class Experiment:
         another policy than the one its method runs now (retrained), or for
         another target error (RQ3's targets move when RQ1 gains seeds) and
         its curve does not show that it ends the same way under the new one."""
-        current = self.model_id(run["method"])
+        current = self.model_id(run["method"], run.get("train_seed"))
         if run.get("model_id") and current and run["model_id"] != current:
             return f"made with policy {run['model_id']}, not {current}"
         if targets is None:
@@ -236,10 +276,11 @@ class Experiment:
             return f"made for target {run.get('target_error', 'unknown')}, not {target:.3f}"
         return None
 
-    def is_done(self, rq: str, method: str, workpiece: str, seed: int, targets: dict[str, float] | None) -> bool:
+    def is_done(self, rq: str, method: str, workpiece: str, seed: int, targets: dict[str, float] | None,
+                train_seed: int | None = None) -> bool:
         """A stored run counts unless it is stale; one that answers a moved
         target is relabelled with it."""
-        path = self.run_file(rq, method, workpiece, seed)
+        path = self.run_file(rq, method, workpiece, seed, train_seed)
         if not path.exists():
             return False
         run = json.loads(path.read_text())
@@ -253,49 +294,52 @@ class Experiment:
             path.write_text(json.dumps(json_ready(run), indent=1))
         return True
 
-    def execute(self, study: Study, todo: list[tuple[str, str, int]], targets: dict[str, float] | None = None) -> None:
-        pending = [(m, w, s) for m, w, s in todo if not self.is_done(study.name, m, w, s, targets)]
+    def execute(self, study: Study, todo: list[tuple[str, str, int, int | None]],
+                targets: dict[str, float] | None = None) -> None:
+        pending = [(m, w, s, t) for m, w, s, t in todo if not self.is_done(study.name, m, w, s, targets, t)]
         if not pending:
             return
         if self.tables_only:
             self.say(f"[{study.name}] {len(pending)} runs missing (--tables-only: not run): "
-                     + ", ".join(f"{m}/{w}/s{s}" for m, w, s in pending))
+                     + ", ".join(run_stem(m, w, s, t).replace("__", "/") for m, w, s, t in pending))
             return
         # one process set per policy the methods need (non-policy methods share the first)
-        groups: dict[str, list] = {}
-        for m, w, s in pending:
+        groups: dict[tuple[str, int | None], list] = {}
+        for m, w, s, t in pending:
             method = methods.get(m)
-            groups.setdefault(method.model or "", []).append((m, w, s))
-        if "" in groups:
-            shared = next((k for k in groups if k), "wp-t")
-            groups.setdefault(shared, []).extend(groups.pop(""))
+            groups.setdefault((method.model or "", t), []).append((m, w, s, t))
+        if ("", None) in groups:
+            shared = next((k for k in groups if k[0]), ("wp-t", self.train_seeds[0]))
+            groups.setdefault(shared, []).extend(groups.pop(("", None)))
         total, done, started = len(pending), 0, time.monotonic()
-        for model_set, items in groups.items():
+        for (model_set, train_seed), items in groups.items():
             # a group of methods that need no policy trains none (lcfa then serves nothing)
-            needs_policy = any(methods.get(m).needs_policy for m, _w, _s in items)
-            model = self.assets.model(model_set) if needs_policy else None
+            needs_policy = any(methods.get(m).needs_policy for m, _w, _s, _t in items)
+            model = self.assets_for(train_seed).model(model_set) if needs_policy else None
             if needs_policy:
                 refused = refuse_failed(model, self.force)
                 if refused:
                     raise AssetError(refused)
             options_cache: dict[tuple[str, str], dict] = {}
-            for m, w, _s in items:
+            for m, w, _s, _t in items:
                 options_cache[(m, w)] = self.options(methods.get(m), w, targets)
             where = (f"{self.jobs} in-process engines" if self.engine == "inprocess" and self.jobs > 1
                      else "an in-process engine" if self.engine == "inprocess" else "a process set")
             self.say(f"[{study.name}] starting {where} with LCFA {model.name if model else '(none)'} "
                      f"for {len(items)} runs")
             calls = [(w, m, s, study.protocol, options_cache[(m, w)], str(model) if model else None,
-                      study.forces and s == 0) for m, w, s in items]
+                      study.forces and s == 0) for m, w, s, _t in items]
             runs = run_episodes(self.engine, self.jobs, calls, clock=self.clock,
                                 overrides=self.overrides + lcfa_model_override(model), log_dir=self.log_dir)
             for i, res, wall_s in runs:
-                m, w, s = items[i]
-                label = f"[{study.name} {done + 1:3d}/{total}] {m:13s} {w} seed {s}"
+                m, w, s, t = items[i]
+                label = (f"[{study.name} {done + 1:3d}/{total}] {m:13s} {w} seed {s}"
+                         + ("" if t is None else f" policy seed {t}"))
                 if isinstance(res, RunFailed):
                     res = {**EpisodeResult.failed(w, m, s, study.protocol, str(res)), "engine": self.engine}
                 res["model"] = model.name if model and methods.get(m).needs_policy else ""
-                res["model_id"] = self.model_id(m) or ""
+                res["model_id"] = self.model_id(m, t) or ""
+                res["train_seed"] = t
                 if targets is not None:
                     res["target_error"] = targets[w]
                 res["wall_s"] = wall_s
@@ -323,7 +367,7 @@ class Experiment:
     def save_run(self, rq: str, res: dict) -> None:
         d = self.runs_dir(rq)
         d.mkdir(parents=True, exist_ok=True)
-        stem = f"{res['method']}__{res['workpiece']}__s{res['seed']}"
+        stem = run_stem(res["method"], res["workpiece"], res["seed"], res.get("train_seed"))
         cloud = res.pop("final_cloud", None)
         if cloud is not None and len(cloud):
             keep = np.random.default_rng(0).permutation(len(cloud))[:4000]
@@ -339,8 +383,8 @@ class Experiment:
         targets = self.targets() if study.needs_target else None
         if name == "rq4" and targets is not None:
             # RQ4's "Training WP-T" row is RQ3's Proposed on WP-E2: reuse those runs
-            self.execute(STUDIES["rq3"], [(m, w, s) for m, w, s in self.plan(study) if m == "proposed"], targets)
-            self.execute(study, [(m, w, s) for m, w, s in self.plan(study) if m != "proposed"], targets)
+            self.execute(STUDIES["rq3"], [key for key in self.plan(study) if key[0] == "proposed"], targets)
+            self.execute(study, [key for key in self.plan(study) if key[0] != "proposed"], targets)
         else:
             self.execute(study, self.plan(study), targets)
         runs = self.load_runs(name)
@@ -350,7 +394,8 @@ class Experiment:
         why = [self.stale(r, targets) for r in runs]
         if any(why):
             self.say(f"[{name}] left out of the tables, stale: "
-                     + ", ".join(f"{r['method']}/{r['workpiece']}/s{r['seed']} ({w})" for r, w in zip(runs, why) if w))
+                     + ", ".join(f"{run_stem(r['method'], r['workpiece'], r['seed'], r.get('train_seed'))}"
+                                 .replace("__", "/") + f" ({w})" for r, w in zip(runs, why) if w))
             runs = [r for r, w in zip(runs, why) if not w]
         summary = tables_for(study, runs, self.out, targets)
         from . import figures
@@ -377,11 +422,13 @@ def tables_for(study: Study, runs: list[dict], out: Path, targets: dict[str, flo
     rule = "|---|" + "---|" * len(study.workpieces)
     if study.name == "rq1":
         lines += ["Final shape error (mm^2, mean +- std), execution time (s) and contact (% of the grinding "
-                  "time); the paper gives these only as figures (Fig. shape_error, Fig. result_shape).", "",
+                  "time); the paper gives these only as figures (Fig. shape_error, Fig. result_shape). "
+                  + POLICY_NOTE, "",
                   header, rule]
         for m, row in cells.items():
             lines.append(f"| {LABELS.get(m, m)} | " + " | ".join(
-                f"{fmt_ms(row[w]['error_mean'], row[w]['error_std'], 3)} ({fmt_ms(row[w]['time_mean'], row[w]['time_std'])} s"
+                f"{fmt_ms(row[w]['error_mean'], row[w]['error_std'], 3)}{policy_spread(row[w], 'error', 3)} "
+                f"({fmt_ms(row[w]['time_mean'], row[w]['time_std'])} s{policy_spread(row[w], 'time', 1)}"
                 + (f"; contact {row[w]['contact_pct']:.0f} %" if math.isfinite(row[w]["contact_pct"]) else "") + ")"
                 if w in row else "" for w in study.workpieces) + " |")
         lines += ["", "Initial shape error (mm^2): " + ", ".join(
@@ -391,7 +438,8 @@ def tables_for(study: Study, runs: list[dict], out: Path, targets: dict[str, flo
         dash = ("the target error not reached (ends below)" if study.needs_target
                 else "stopped by the force limit")
         lines += [f"Execution time (s, mean +- std; '-': {dash}) ; in-limit force ratio "
-                  "(% of the segments in contact); contact (% of the grinding time). Paper values in brackets.",
+                  "(% of the segments in contact); contact (% of the grinding time). Paper values in brackets. "
+                  + POLICY_NOTE,
                   "", header, rule]
         for m, row in cells.items():
             entries = []
@@ -403,7 +451,8 @@ def tables_for(study: Study, runs: list[dict], out: Path, targets: dict[str, flo
                 p = paper.get(m, {}).get(w)
                 ptxt = "" if p is None else f" [{fmt_ms(p[0], p[1]) if p[0] is not None else '-'}; {p[2]}]"
                 contact = "" if not math.isfinite(c["contact_pct"]) else f"; contact {c['contact_pct']:.0f}"
-                entries.append(f"{fmt_ms(c['time_mean'], c['time_std'])}; {c['in_limit_pct']:.0f}{contact}{ptxt}")
+                entries.append(f"{fmt_ms(c['time_mean'], c['time_std'])}{policy_spread(c, 'time', 1)}; "
+                               f"{c['in_limit_pct']:.0f}{contact}{ptxt}")
             lines.append(f"| {LABELS.get(m, m)} | " + " | ".join(entries) + " |")
         if targets:
             lines += ["", "Target shape error (mm^2, e_f + 0.2 (e_0 - e_f) from RQ1's Proposed): " + ", ".join(
@@ -433,6 +482,18 @@ def tables_for(study: Study, runs: list[dict], out: Path, targets: dict[str, flo
     return {"table": name, "cells": cells, "targets": targets}
 
 
+POLICY_NOTE = ("A learned method's cell pools its policies (one per training seed) over the episode seeds; "
+               "'pol sd' is the std of the policies' own means, the training seed's share of the spread.")
+
+
+def policy_spread(cell: dict, figure: str, digits: int) -> str:
+    """' [pol sd X over N]' for a cell of several policies, else ''."""
+    if "policies" not in cell:
+        return ""
+    sd = cell[f"{figure}_policy_std"]
+    return f" [pol sd {'-' if not math.isfinite(sd) else f'{sd:.{digits}f}'} over {len(cell['policies'])}]"
+
+
 def _num(v: float) -> str:
     return "" if v is None or not math.isfinite(v) else f"{v:.4f}"
 
@@ -442,7 +503,7 @@ def training_args(args: argparse.Namespace) -> list[str]:
     and what the command line changes of it."""
     out = list(EXPERIMENT_TRAINING)
     for flag, train_flag in (("hidden", "--hidden"), ("layers", "--layers"), ("epochs", "--epochs"),
-                             ("patience", "--patience"), ("train_seed", "--seed")):
+                             ("patience", "--patience")):
         if getattr(args, flag) is not None:
             out += [train_flag, str(getattr(args, flag))]
     return out
@@ -470,8 +531,9 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--layers", type=int, help="LSTM layers for training")
     parser.add_argument("--epochs", type=int, help="maximum training epochs")
     parser.add_argument("--patience", type=int, help="early stopping: epochs without a better validation loss")
-    parser.add_argument("--train-seed", type=int, help="training seed of the policies (default: lcfa's setting); "
-                        "give them a --models folder of their own")
+    parser.add_argument("--train-seeds", default="0-2",
+                        help="training seeds: one policy per seed and training set, each run on every episode "
+                             "seed, so learned rows show the training seed's spread (default 0-2)")
     parser.add_argument("--log-dir", help="service logs")
     parser.add_argument("--tables-only", action="store_true",
                         help="rebuild the tables and figures from the stored runs; run and train nothing")
@@ -493,6 +555,13 @@ def main(argv: list[str]) -> int:
         parser.error(f"--seeds {args.seeds!r}: comma-separated integers expected")
     if any(not 0 <= s < args.reps for s in only_seeds):
         parser.error(f"--seeds {args.seeds!r}: each seed must be in 0..{args.reps - 1} (--reps {args.reps})")
+    from decompgrind.services.lcfa.reliability import parse_seeds
+    try:
+        train_seeds = tuple(parse_seeds(args.train_seeds))
+    except ValueError:
+        train_seeds = ()
+    if not train_seeds or any(t < 0 for t in train_seeds):
+        parser.error(f"--train-seeds {args.train_seeds!r}: e.g. 0-2 or 0,3,5")
     say = lambda text: print(text, file=sys.stderr, flush=True)
     train_args = training_args(args)
     clock = args.clock or "lockstep"
@@ -504,7 +573,8 @@ def main(argv: list[str]) -> int:
                      only_methods=tuple(args.methods.split(",")) if args.methods else (),
                      only_workpieces=tuple(args.workpieces.split(",")) if args.workpieces else (),
                      only_seeds=only_seeds, say=say,
-                     tables_only=args.tables_only, engine=args.engine, jobs=args.jobs, force=args.force)
+                     tables_only=args.tables_only, engine=args.engine, jobs=args.jobs, force=args.force,
+                     train_seeds=train_seeds)
     # RQ2 first: it needs one policy and the shortest episodes; RQ3 and RQ4 need RQ1's Proposed runs
     which = ["rq2", "rq1", "rq3", "rq4"] if args.which == "all" else [args.which]
     if args.fresh:
@@ -525,7 +595,7 @@ def main(argv: list[str]) -> int:
     old.update(json_ready(summary))
     from decompgrind.shared.provenance import git_commit
     old["_meta"] = {"reps": args.reps, "clock": clock, "engine": args.engine, "jobs": args.jobs,
-                    "overrides": overrides, "train_args": train_args,
+                    "overrides": overrides, "train_args": train_args, "train_seeds": list(train_seeds),
                     "git_commit": git_commit(), "code": str(REPO_ROOT), "wall_s": time.monotonic() - started}
     summary_file.write_text(json.dumps(old, indent=1))
     say(f"done in {(time.monotonic() - started) / 60:.1f} min; tables and figures in {exp.out}")

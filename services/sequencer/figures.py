@@ -92,6 +92,15 @@ def result_shape(study, runs, path: Path) -> Path:
     return path
 
 
+def rep0_file(runs_dir: Path, method: str, workpiece: str, kind: str) -> Path:
+    """Repetition 0's array file of a cell; for a learned method, that of
+    its first policy (the lowest training seed)."""
+    plain = runs_dir / f"{method}__{workpiece}__s0.{kind}.npy"
+    seeded = sorted(runs_dir.glob(f"{method}__{workpiece}__s0__t*.{kind}.npy"),
+                    key=lambda p: int(p.name.split("__t")[1].split(".")[0]))
+    return plain if plain.exists() or not seeded else seeded[0]
+
+
 def final_shapes(study, runs, runs_dir: Path, path: Path) -> Path | None:
     """Table result_shape: the final observed cloud of repetition 0 per method
     and workpiece, coloured by height (x) and seen from the side."""
@@ -104,7 +113,7 @@ def final_shapes(study, runs, runs_dir: Path, path: Path) -> Path | None:
     for i, m in enumerate(ms):
         for j, w in enumerate(ws):
             ax = fig.add_subplot(len(ms), len(ws), i * len(ws) + j + 1, projection="3d")
-            cloud_file = runs_dir / f"{m}__{w}__s0.cloud.npy"
+            cloud_file = rep0_file(runs_dir, m, w, "cloud")
             if cloud_file.exists():
                 p = np.load(cloud_file)
                 ax.scatter(p[:, 1], p[:, 2], p[:, 0], c=p[:, 0], s=0.5, cmap="viridis")
@@ -139,7 +148,7 @@ def force_figure(study, runs, runs_dir: Path, path: Path, target_ft: float = 4.0
     any_data = False
     for j, w in enumerate(ws):
         for m in study.methods:
-            f_file = runs_dir / f"{m}__{w}__s0.forces.npy"
+            f_file = rep0_file(runs_dir, m, w, "forces")
             if not f_file.exists():
                 continue
             d = np.load(f_file).astype(float)
