@@ -189,6 +189,22 @@ def test_demonstrated_only_keeps_targets_where_the_controller_demonstrated(tmp_p
         assert np.isfinite(seq.targets).all(axis=1).sum() == 59
 
 
+def test_end_at_demonstration_drops_the_retract_but_keeps_the_approach(tmp_path):
+    """The controller's retract after the segment is neither input nor
+    target; the approach before it stays (inputs and targets)."""
+    demo = demonstration(4, 0.5, duration_s=3.0)
+    modes = ["move"] * 1000 + ["demonstrate"] * 1000 + ["retract"] * 1000
+    path = write_recording(tmp_path / "r.mcap", [{**demo, "id": "a", "modes": modes}])
+    (seq,) = episode_sequences(read_recording(path, end_at_demonstration=True).episodes[0], 50, phase=0)
+    last_demonstrated = 1999
+    assert len(seq.inputs) == 39                       # steps 0..38: step t's target tick 50 (t + 1) <= 1999
+    assert (np.arange(len(seq.inputs)) * 50 + 50 <= last_demonstrated).all()
+    assert np.isfinite(seq.targets).all()              # the approach (ticks < 1000) keeps its targets
+    np.testing.assert_allclose(seq.targets[5], demo["leader"][251:301].mean(0))
+    (whole,) = episode_sequences(read_recording(path).episodes[0], 50, phase=0)
+    assert len(whole.inputs) == 60                     # without it, the retract is in the data
+
+
 def test_recording_without_leader_states_fails_clearly(tmp_path):
     path = write_recording(tmp_path / "follower-only.mcap", [{**demonstration(3, 0.5, 0.5), "id": "a"}],
                            leader=False)

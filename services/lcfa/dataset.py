@@ -15,6 +15,13 @@ retract are the controller's, not the person's. They stay in the inputs, so
 the recurrent state sees the stream as the service does, but carry no loss.
 A recording without commands keeps every step as a target.
 
+With ``end_at_demonstration``, each episode ends at its last demonstrated
+tick: the controller's retract after the segment (0.2-0.7 s, 5 mm back, in
+every demonstration) is neither input nor target. A policy never runs in
+it, and learning it taught some policies to pull back after a few seconds
+of contact, then run away with their own follower's speed (docs/lcfa.md,
+"Why policies fail"). The approach before the segment stays.
+
 Each episode's follower and leader streams go through the same
 :class:`~decompgrind.services.lcfa.stream.Decimator` the service uses, which
 gives policy-rate pairs (z_f at step t, z_l at step t+1) in sequences that
@@ -63,6 +70,7 @@ class Episode:
     leader_z: np.ndarray
     # seqs whose command was in demonstrate mode; None: the recording has no commands
     demonstrated: frozenset | None = None
+    end_seq: int | None = None    # the last demonstrated tick (end_at_demonstration); None: the whole episode
 
     @property
     def duration_s(self) -> float:
@@ -122,7 +130,8 @@ def expand(patterns: list[str]) -> list[Path]:
     return sorted(found)
 
 
-def read_recording(path: str | Path, cell: str | None = None, demonstrated_only: bool = False) -> Recording:
+def read_recording(path: str | Path, cell: str | None = None, demonstrated_only: bool = False,
+                   end_at_demonstration: bool = False) -> Recording:
     """The demonstration episodes of one MCAP file."""
     path = Path(path)
     try:
@@ -132,12 +141,12 @@ def read_recording(path: str | Path, cell: str | None = None, demonstrated_only:
     with fh:
         try:
             reader = make_reader(fh)
-            rows = _read_rows(reader, cell, path, demonstrated_only)
+            rows = _read_rows(reader, cell, path, demonstrated_only or end_at_demonstration)
         except DatasetError:
             raise
         except Exception as exc:  # the mcap reader raises many types on a damaged file
             raise DatasetError(f"{path}: not a readable MCAP recording: {type(exc).__name__}: {exc}") from None
-    return _split_episodes(path, rows)
+    return _split_episodes(path, rows, demonstrated_only, end_at_demonstration)
 
 
 def _read_rows(reader, cell: str | None, path: Path, with_commands: bool) -> dict:
@@ -190,7 +199,8 @@ def _count(table: dict, reason: str) -> None:
     table[reason] = table.get(reason, 0) + 1
 
 
-def _split_episodes(path: Path, rows: dict) -> Recording:
+def _split_episodes(path: Path, rows: dict, demonstrated_only: bool = True,
+                    end_at_demonstration: bool = False) -> Recording:
     cell = rows["cell"] or "<cell>"
     starts = [msg for *_at, msg in rows["episode"] if msg["state"] == "start"]
     if not starts:
@@ -237,8 +247,9 @@ def _split_episodes(path: Path, rows: dict) -> Recording:
         if l1 - l0 == 0:
             raise DatasetError(f"{path}: episode {ep_id!r} has no leader states on grind/{cell}/hw/leader/state")
         demonstrated = frozenset(seq for seq, demo in commands[c0:c1] if demo) if commands and c1 > c0 else None
+        end_seq = max(demonstrated) if end_at_demonstration and demonstrated else None
         episodes.append(Episode(path, ep_id, workpiece, f_seq[f0:f1], f_z[f0:f1], l_seq[l0:l1], l_z[l0:l1],
-                                demonstrated))
+                                demonstrated if demonstrated_only else None, end_seq))
     if not episodes:
         raise DatasetError(f"{path}: no demonstration episodes (method {DEMONSTRATION!r})"
                            + (f"; skipped: {skipped}" if skipped else ""))
@@ -263,6 +274,8 @@ def episode_sequences(ep: Episode, decimation: int, phase: int) -> list[Sequence
 
     missing = np.full(6, np.nan)
     for step in follower:
+        if ep.end_seq is not None and step.seq + decimation > ep.end_seq:
+            break     # the target would lie in the controller's retract
         if step.fresh:
             close()
         nxt = leader.get(step.seq + decimation)
@@ -278,11 +291,11 @@ def episode_sequences(ep: Episode, decimation: int, phase: int) -> list[Sequence
 
 def build_dataset(paths: list[Path], decimation: int = 50, phases: int = 1, val_fraction: float = 0.2,
                   seed: int = 0, residual: bool = True, cell: str | None = None,
-                  demonstrated_only: bool = False) -> Dataset:
+                  demonstrated_only: bool = False, end_at_demonstration: bool = False) -> Dataset:
     recordings, not_demonstrations = [], []
     for p in paths:
         try:
-            recordings.append(read_recording(p, cell, demonstrated_only))
+            recordings.append(read_recording(p, cell, demonstrated_only, end_at_demonstration))
         except NoDemonstration as exc:
             not_demonstrations.append(str(exc))
     if not recordings:

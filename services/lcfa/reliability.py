@@ -85,6 +85,8 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--input-noise", type=float)
     parser.add_argument("--hidden", type=int)
     parser.add_argument("--layers", type=int)
+    parser.add_argument("--end-at-demonstration", action="store_true",
+                        help="train without the controller's retract after each demonstration (a remedy, docs/lcfa.md)")
     parser.add_argument("--out", default=str(REPO_ROOT / "results" / "lcfa_reliability.md"),
                         help="the table (markdown; a .json beside it holds every figure)")
     parser.add_argument("--json", action="store_true", help="print the rows as one JSON object")
@@ -101,6 +103,8 @@ def main(argv: list[str]) -> int:
     for flag in ("epochs", "patience", "phases", "input_noise", "hidden", "layers"):
         if getattr(args, flag) is not None:
             extra += [f"--{flag.replace('_', '-')}", str(getattr(args, flag))]
+    if args.end_at_demonstration:
+        extra.append("--end-at-demonstration")
     say = lambda text: print(text, file=sys.stderr, flush=True)
     command = "decompgrind experiment lcfa " + " ".join(argv)
     rows = []

@@ -373,6 +373,7 @@ def run(args: argparse.Namespace) -> int:
                        grad_clip=tc["grad_clip"], seed=pick(args.seed, tc["seed"]),
                        device=pick(args.device, lc["device"]), shift_mm=pick(args.shift_mm, tc["shift_mm"]),
                        input_noise=pick(args.input_noise, tc["input_noise"]))
+    end_at_demo = bool(args.end_at_demonstration or tc.get("end_at_demonstration", False))
     threads = pick(args.threads, tc["threads"])
     if threads > 0:
         torch.set_num_threads(threads)
@@ -384,7 +385,8 @@ def run(args: argparse.Namespace) -> int:
         paths = expand(args.recordings)
         ds = build_dataset(paths, decimation=lc["decimation"], phases=pick(args.phases, tc["phases"]),
                            val_fraction=tc["val_fraction"], seed=tcfg.seed, residual=arch.residual,
-                           cell=args.cell, demonstrated_only=args.demonstrated_only)
+                           cell=args.cell, demonstrated_only=args.demonstrated_only,
+                           end_at_demonstration=end_at_demo)
     except (DatasetError, ValueError) as exc:
         print(f"decompgrind train: {exc}", file=sys.stderr)
         return 2
@@ -401,7 +403,7 @@ def run(args: argparse.Namespace) -> int:
         ds.output_hi[0] += tcfg.shift_mm * 1e-3
     settings_used = {"decimation": lc["decimation"], "window": tcfg.window, "train": asdict(tcfg),
                      "phases": pick(args.phases, tc["phases"]), "val_fraction": tc["val_fraction"],
-                     "demonstrated_only": bool(args.demonstrated_only)}
+                     "demonstrated_only": bool(args.demonstrated_only), "end_at_demonstration": end_at_demo}
     out_path = Path(args.out)
     state_path = resume_file(out_path)
     identity = {"architecture": asdict(arch), "settings": settings_used,
