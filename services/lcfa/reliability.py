@@ -75,6 +75,19 @@ def table(rows: list[dict], command: str) -> str:
     return "\n".join(lines)
 
 
+def rejudge(model: Path, before: dict, engine: str, say) -> dict:
+    """The policy's closed-loop evaluation made again on the same parts and
+    seeds with the settings in force now; stored in the checkpoint."""
+    from .evaluate import evaluate, lockstep_cell
+    from .model import store_evaluation
+    evaluation = evaluate(model, before["workpieces"], before["seeds"],
+                          engine=lambda m: lockstep_cell(m, engine=engine), say=say)
+    evaluation["candidate"] = before.get("candidate")
+    evaluation["judged_again"] = {"was": before.get("summary")}
+    store_evaluation(model, evaluation)
+    return evaluation
+
+
 def main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="decompgrind experiment lcfa", description=__doc__.split("\n\n")[0])
     parser.add_argument("--train-seeds", default="0-9", help="training seeds, e.g. 0-9 or 0,3,5 (default 0-9)")
@@ -85,6 +98,9 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--input-noise", type=float)
     parser.add_argument("--hidden", type=int)
     parser.add_argument("--layers", type=int)
+    parser.add_argument("--rejudge", action="store_true",
+                        help="judge each cached policy again in closed loop with today's settings (e.g. a controller "
+                             "default changed since it was trained) and store the new evaluation in it")
     parser.add_argument("--end-at-demonstration", action="store_true",
                         help="train without the controller's retract after each demonstration (a remedy, docs/lcfa.md)")
     parser.add_argument("--out", default=str(REPO_ROOT / "results" / "lcfa_reliability.md"),
@@ -117,6 +133,8 @@ def main(argv: list[str]) -> int:
             model = assets.model("wp-t")
             info = json.loads(model.with_suffix(".json").read_text())
             evaluation = read_evaluation(model)
+            if args.rejudge and evaluation is not None:
+                evaluation = rejudge(model, evaluation, args.engine, say)
         except (AssetError, CheckpointError) as exc:
             say(f"[lcfa seed {seed}] {exc}")
             model, info, evaluation = None, {"wall_s": time.monotonic() - started}, None
