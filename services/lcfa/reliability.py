@@ -101,8 +101,9 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--rejudge", action="store_true",
                         help="judge each cached policy again in closed loop with today's settings (e.g. a controller "
                              "default changed since it was trained) and store the new evaluation in it")
-    parser.add_argument("--end-at-demonstration", action="store_true",
-                        help="train without the controller's retract after each demonstration (a remedy, docs/lcfa.md)")
+    parser.add_argument("--keep-retract", action="store_true",
+                        help="train on the controller's retract after each demonstration too (the recipe before "
+                             "its remedy, docs/lcfa.md)")
     parser.add_argument("--out", default=str(REPO_ROOT / "results" / "lcfa_reliability.md"),
                         help="the table (markdown; a .json beside it holds every figure)")
     parser.add_argument("--json", action="store_true", help="print the rows as one JSON object")
@@ -119,8 +120,8 @@ def main(argv: list[str]) -> int:
     for flag in ("epochs", "patience", "phases", "input_noise", "hidden", "layers"):
         if getattr(args, flag) is not None:
             extra += [f"--{flag.replace('_', '-')}", str(getattr(args, flag))]
-    if args.end_at_demonstration:
-        extra.append("--end-at-demonstration")
+    if args.keep_retract:
+        extra.append("--keep-retract")
     say = lambda text: print(text, file=sys.stderr, flush=True)
     command = "decompgrind experiment lcfa " + " ".join(argv)
     rows = []

@@ -27,6 +27,10 @@ DEFAULTS = {
         "grad_clip": 1.0,
         "shift_mm": 15.0,      # random normal-position offset per training sequence (train.shift_positions)
         "input_noise": 0.0,    # Gaussian noise on the inputs while training, in units of each input's spread
+        # each demonstration ends at its last demonstrated tick: the controller's
+        # retract is not learned (it taught policies to pull back after ~3 s of
+        # contact and run away, docs/lcfa.md "Why policies fail")
+        "end_at_demonstration": True,
         "seed": 0,
         "threads": 0,          # torch threads for training (0: torch's default); small models train faster on 1
     },

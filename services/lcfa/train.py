@@ -373,7 +373,7 @@ def run(args: argparse.Namespace) -> int:
                        grad_clip=tc["grad_clip"], seed=pick(args.seed, tc["seed"]),
                        device=pick(args.device, lc["device"]), shift_mm=pick(args.shift_mm, tc["shift_mm"]),
                        input_noise=pick(args.input_noise, tc["input_noise"]))
-    end_at_demo = bool(args.end_at_demonstration or tc.get("end_at_demonstration", False))
+    end_at_demo = bool(tc["end_at_demonstration"]) and not args.keep_retract
     threads = pick(args.threads, tc["threads"])
     if threads > 0:
         torch.set_num_threads(threads)

@@ -27,9 +27,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--input-noise", type=float, help="input noise in units of each input's spread")
     parser.add_argument("--demonstrated-only", action="store_true",
                         help="targets only where the controller was in demonstrate mode (moves stay inputs)")
-    parser.add_argument("--end-at-demonstration", action="store_true",
-                        help="end each demonstration at its last demonstrated tick: the controller's retract "
-                             "after the segment is not learned (lcfa.train.end_at_demonstration)")
+    parser.add_argument("--keep-retract", action="store_true",
+                        help="learn each demonstration to its end, the controller's retract after the segment "
+                             "included (before the recipe's lcfa.train.end_at_demonstration; for comparison)")
     parser.add_argument("--no-residual", action="store_true",
                         help="predict x_l and dx_l directly, not as the follower's plus a gap (see docs/lcfa.md)")
     parser.add_argument("--resume", action="store_true",
