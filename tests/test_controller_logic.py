@@ -588,3 +588,43 @@ def test_reference_bound_lets_the_lead_of_a_balanced_contact_through():
     first = bound.apply(z, follower, DT)  # a segment's first cycle: the lead starts at the follower
     assert first[0] - follower.x[0] == pytest.approx(DEFAULTS["policy_bound"]["lead_rate_mm_s"][0] * 1e-3 * DT)
     assert bound.limited and "lead" in bound.what
+
+
+def test_reference_bound_budgets_the_lead_growth_per_policy_period():
+    """The policy's reference is a 20 Hz staircase and the rate comes from
+    the demonstrations' lead growth between policy ticks: a tick that steps
+    the lead by rate x policy period is let through at once, a bigger step is
+    cut to it, and the sustained growth stays at the rate."""
+    cfg = settings()
+    cfg["policy_bound"] = dict(cfg["policy_bound"], enabled=True)
+    bound = safety.ReferenceBound(cfg, GAINS)
+    period = cfg["decimation"]
+    step_m = cfg["policy_bound"]["lead_rate_mm_s"][0] * 1e-3 * period * DT     # 1 mm at 20 mm/s, 20 Hz
+    fn = 7.0                            # a contact whose cap (25 mm) never binds here
+    follower = modes.Arm(0.0, 0, (-0.02, 0.0), (0.0, 0.0), (-fn, 2.0), (-0.02, 0, 0, 0, 0, 0))
+
+    def ticks(leads_m):
+        """Hold each lead for one policy period; the cycles bounded per tick."""
+        bounded = []
+        for lead in leads_m:
+            z = (follower.x[0] + lead, 0.0, 0.0, 0.0, fn, -2.0)
+            n = 0
+            for _ in range(period):
+                out = bound.apply(z, follower, DT)
+                n += bound.limited
+            bounded.append((n, out[0] - follower.x[0]))
+        return bounded
+
+    bound.reset()
+    ticks([0.0])                        # a period at rest fills the budget
+    steps = ticks([step_m * (i + 1) for i in range(10)])
+    assert all(n == 0 for n, _ in steps)                              # the staircase at the rate passes untouched
+    assert steps[-1][1] == pytest.approx(10 * step_m)
+    bound.reset()
+    ticks([0.0])
+    (n, lead), = ticks([3 * step_m])[-1:]
+    assert n == period and lead == pytest.approx(2 * step_m, rel=0.02)   # one full budget and one period's refill
+    # sustained: 10 mm asked at once is reached at the rate, not sooner
+    bound.reset()
+    ramp = ticks([0.010] * 12)
+    assert ramp[8][1] < 0.010 - 0.5 * step_m and ramp[-1][1] == pytest.approx(0.010)

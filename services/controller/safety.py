@@ -214,6 +214,15 @@ class ReferenceBound:
     delayed. In free space the follower then approaches at about
     speed_max + (Kp / Kd) lead_margin + force_lead_max / (J Kd) at most, and
     the lead a person's demonstration shows is never bounded.
+
+    The rate is a budget per policy period, not per cycle: the policy's
+    reference is a 20 Hz staircase, and the demonstrations' lead growth (the
+    rate's source) is measured between policy ticks, so a tick may step the
+    lead by rate x policy period at once (1 mm on X) when the budget has
+    refilled. A per-cycle rate ramped every such step over up to 50 cycles
+    and counted a demonstrator-like policy as bounded in a third of its
+    cycles (docs/lcfa.md, "Reference bound"). The budget starts empty at a
+    segment's start, where a lunge begins.
     """
 
     def __init__(self, cfg: dict, g: Gains):
@@ -222,16 +231,21 @@ class ReferenceBound:
         self.margin = tuple(v * 1e-3 for v in b["lead_margin_mm"])
         self.lead_max = b["lead_max_mm"] * 1e-3
         self.rate = tuple(v * 1e-3 for v in b["lead_rate_mm_s"])
+        policy_period = cfg["decimation"] * cfg["period_s"]
+        self.budget_max = tuple(r * policy_period for r in self.rate)
         self.f_lead = tuple(float(v) for v in b["force_lead_max_n"])
         self.v_max = tuple(v * 1e-3 for v in b["speed_max_mm_s"])
         self.gap_per_n = tuple(2.0 / (g.j[a] * g.kp[a]) for a in (0, 1))
         self.lead = [0.0, 0.0]        # the bounded lead of the last cycle
+        self.budget = [0.0, 0.0]      # how far the lead may still grow now (metres)
         self.limited = False          # whether the last cycle changed the reference
         self.what = ""
 
     def reset(self) -> None:
-        """The reference starts at the follower (a segment's start, after a hold)."""
+        """The reference starts at the follower (a segment's start, after a hold),
+        with no growth budget."""
         self.lead = [0.0, 0.0]
+        self.budget = [0.0, 0.0]
 
     def apply(self, z: Sequence[float], follower: Arm, dt: float) -> tuple[float, ...]:
         if not self.on:
@@ -240,12 +254,13 @@ class ReferenceBound:
         out = list(z)
         what = []
         for a in (0, 1):
-            step = self.rate[a] * dt
+            budget = min(self.budget[a] + self.rate[a] * dt, self.budget_max[a])
             want = z[a] - follower.x[a]
             prev = self.lead[a]
             cap = min(self.lead_max, self.margin[a] + self.gap_per_n[a] * abs(follower.f[a]))
-            lead = min(max(want, min(prev, 0.0) - step), max(prev, 0.0) + step)
+            lead = min(max(want, min(prev, 0.0) - budget), max(prev, 0.0) + budget)
             lead = min(max(lead, -cap), cap)
+            self.budget[a] = budget - max(lead - max(prev, 0.0), min(prev, 0.0) - lead, 0.0)
             if abs(lead - want) > 1e-9:
                 what.append(f"x[{a}] lead {want * 1e3:.1f} -> {lead * 1e3:.1f} mm")
             self.lead[a] = lead
