@@ -308,7 +308,7 @@ def test_a_policy_that_jumps_22_mm_ahead_is_bounded_over_zenoh(cell, zsession, s
     at a segment's start and the follower lunged into the belt at 70 mm/s
     (docs/results.md, "The demo"); bounded, it approaches at the speed a
     demonstration shows and F_T stays under the limit."""
-    _, tap = cell("WP-S1", "--set", "controller.policy_bound.enabled=true")
+    _, tap = cell("WP-S1")                                     # the bound is on by default
     setpoint_publisher(7.0, gap=0.022)
     wait_status(zsession, lambda st: st["lcfa_alive"])
     reply = segment(zsession, id="jump", method="policy", plane=[0.0, 0.0, 12.0], timeout_s=3.0, lead_mm=20.0)
@@ -322,8 +322,11 @@ def test_a_policy_that_jumps_22_mm_ahead_is_bounded_over_zenoh(cell, zsession, s
     b = DEFAULTS["policy_bound"]
     v_bound = (b["speed_max_mm_s"][0] + GAINS.kp[0] / GAINS.kd[0] * b["lead_margin_mm"][0]
                + b["force_lead_max_n"][0] / (GAINS.j[0] * GAINS.kd[0]) * 1e3) * 1e-3
-    assert max(s["dx"][0] for s in grinding) < v_bound              # unbounded: 76 mm/s (test_controller_logic)
-    assert max(abs(s["f"][1]) for s in grinding) < LIMIT
+    v_max, ft_max = max(s["dx"][0] for s in grinding), max(abs(s["f"][1]) for s in grinding)
+    print(f"22 mm jump over Zenoh: approach {v_max * 1e3:.1f} mm/s (bound {v_bound * 1e3:.1f}), F_T max {ft_max:.2f} N, "
+          f"{fig['lead_limited_cycles']} of {fig['samples']} cycles bounded, end {reply['reason']}")
+    assert v_max < v_bound                                          # unbounded: 76 mm/s (test_controller_logic)
+    assert ft_max < LIMIT
     events = [e for e in tap.events if e["kind"] == "lead_limited"]
     assert events and events[0]["segment"] == "jump" and "lead" in events[0]["detail"]
     st = wait_status(zsession, lambda st: st["stats"].get("lead_limited", 0) >= fig["lead_limited_cycles"])

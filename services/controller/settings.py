@@ -85,13 +85,11 @@ DEFAULTS = {
     # axis [X, Z] (safety.ReferenceBound): the lead a balanced contact
     # explains, 2 |F_f| / (J Kp) = 2.8 mm per N, plus the margin, never more
     # than the static gap at the force limit (25 mm at 9 N), growing at most
-    # at the rate. Margin, rate, force lead and speed are the 99.9th
-    # percentiles of the WP-T demonstrations (demonstrated ticks), rounded
-    # up: a policy that leads as a person did is never bounded (docs/lcfa.md).
-    # OFF by default: the force-dependent cap makes a constant 6.5 N policy
-    # chatter on WP-S1 (in contact 19 % of 15 s, bounded every cycle;
-    # docs/lcfa.md) -- the cap must not follow the measured force down at once.
-    "policy_bound": {"enabled": False, "lead_margin_mm": [6.0, 8.0], "lead_max_mm": 25.0,
+    # at the rate (a budget per policy period). Margin, rate, force lead and
+    # speed are the 99.9th percentiles of the WP-T demonstrations
+    # (demonstrated ticks, 20 Hz), rounded up: a policy that leads as a
+    # person did is hardly bounded (docs/lcfa.md, "Reference bound").
+    "policy_bound": {"enabled": True, "lead_margin_mm": [6.0, 8.0], "lead_max_mm": 25.0,
                      "lead_rate_mm_s": [20.0, 40.0], "force_lead_max_n": [1.5, 4.0],
                      "speed_max_mm_s": [25.0, 90.0]},
     "limits": {
