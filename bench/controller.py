@@ -279,19 +279,33 @@ class Disturbance:
         return self.result
 
 
+def measure_condition(condition: str, seconds: float, period: float, fifo: int, overrides: tuple[str, ...]) -> dict:
+    load_before = os.getloadavg()
+    disturbance = Disturbance(condition, seconds)
+    r = measure(seconds, period, fifo, overrides=overrides, disturbance=disturbance)
+    r["load_average_before"] = [round(v, 2) for v in load_before]
+    r["load_average_after"] = [round(v, 2) for v in os.getloadavg()]
+    if disturbance.result:
+        r["flood"] = disturbance.result
+    return r
+
+
 def measure_conditions(conditions: list[str], seconds: float, period: float, fifo: int,
                        overrides: tuple[str, ...]) -> dict:
-    out = {}
-    for condition in conditions:
-        load_before = os.getloadavg()
-        disturbance = Disturbance(condition, seconds)
-        r = measure(seconds, period, fifo, overrides=overrides, disturbance=disturbance)
-        r["load_average_before"] = [round(v, 2) for v in load_before]
-        r["load_average_after"] = [round(v, 2) for v in os.getloadavg()]
-        if disturbance.result:
-            r["flood"] = disturbance.result
-        out[condition] = r
+    out = {c: measure_condition(c, seconds, period, fifo, overrides) for c in conditions}
     return {"conditions": out, "seconds": seconds, "fifo_priority": fifo, "controller_overrides": list(overrides)}
+
+
+def measure_variants(variants: list[tuple[str, ...]], conditions: list[str], seconds: float, period: float,
+                     fifo: int, overrides: tuple[str, ...]) -> dict:
+    """Each condition measured for every variant in turn, before the next
+    condition: the variants of one condition meet the same machine within
+    a minute of each other (side by side in one run)."""
+    out: list[dict] = [{"controller_overrides": list(overrides + v), "conditions": {}} for v in variants]
+    for condition in conditions:
+        for v, slot in zip(variants, out):
+            slot["conditions"][condition] = measure_condition(condition, seconds, period, fifo, overrides + v)
+    return {"variants": out, "seconds": seconds, "fifo_priority": fifo}
 
 
 def main(argv: list[str]) -> int:
@@ -307,6 +321,9 @@ def main(argv: list[str]) -> int:
                              "controller.realtime.gil_switch_interval_s=0")
     parser.add_argument("--conditions", default="",
                         help="comma-separated, each measured in turn in this run: quiet, hogs, flood (simhw arms)")
+    parser.add_argument("--variant", action="append", default=[], metavar='"controller.KEY=VALUE ..."',
+                        help="with --conditions: a set of controller settings (space-separated) to compare; "
+                             "each condition is measured for every variant in turn")
     parser.add_argument("--arms", choices=("simhw", "ur", "both"), default="simhw",
                         help="ur: the ur backend (real ur_rtde) against two simulated URs (services/ursim), "
                              "at 500 Hz; both: simhw then ur, both at 500 Hz, side by side")
@@ -320,7 +337,8 @@ def main(argv: list[str]) -> int:
     if args.flood:
         flood_process(args.seconds, args.endpoint)
         return 0
-    bad = [o for o in args.set if not o.startswith("controller.") or "=" not in o]
+    variants = [tuple(v.split()) for v in args.variant]
+    bad = [o for o in args.set + [o for v in variants for o in v] if not o.startswith("controller.") or "=" not in o]
     if bad:
         parser.error(f"--set {bad[0]}: expected controller.KEY=VALUE")
     conditions = [c for c in args.conditions.split(",") if c]
@@ -329,6 +347,21 @@ def main(argv: list[str]) -> int:
         parser.error(f"--conditions: unknown {unknown[0]!r} (quiet, hogs, flood)")
     if conditions and args.arms != "simhw":
         parser.error("--conditions: with --arms simhw only")
+    if variants and not conditions:
+        parser.error("--variant: with --conditions only")
+    if variants:
+        try:
+            r = measure_variants(variants, conditions, args.seconds, args.period, args.fifo, tuple(args.set))
+        except RuntimeError as exc:
+            print(f"decompgrind bench controller: {exc}", file=sys.stderr)
+            return 1
+        if args.json:
+            print(json.dumps(r))
+            return 0
+        for v in r["variants"]:
+            print(" ".join(v["controller_overrides"]) or "(defaults)")
+            report_conditions(v["conditions"])
+        return 0
     if conditions:
         try:
             r = measure_conditions(conditions, args.seconds, args.period, args.fifo, tuple(args.set))
@@ -339,10 +372,7 @@ def main(argv: list[str]) -> int:
             print(json.dumps(r))
             return 0
         print(f"controller loop, {r['seconds']:.0f} s per condition (demonstration on WP-T1, wall clock)")
-        for name, c in r["conditions"].items():
-            print(f"  {name:6s} load {c['load_average_before'][0]:.1f}: compute p99 {c['compute_us']['p99']:.0f} us, "
-                  f"misses {c['miss_rate'] * 100:.2f} % (empty loop {c['empty_miss_rate'] * 100:.2f} %), "
-                  f"miss ratio {c['miss_ratio']:.2f}, segment {c['segment_reason']}")
+        report_conditions(r["conditions"])
         return 0
     runs = ("simhw", "ur") if args.arms == "both" else (args.arms,)
     period = 0.002 if args.arms == "both" else args.period
@@ -359,6 +389,15 @@ def main(argv: list[str]) -> int:
     for r in results:
         report(r)
     return 0
+
+
+def report_conditions(conditions: dict) -> None:
+    for name, c in conditions.items():
+        print(f"  {name:6s} load {c['load_average_before'][0]:.1f}: compute p50 {c['compute_us']['p50']:.0f} "
+              f"p99 {c['compute_us']['p99']:.0f} us (CPU p99 {c['cpu_us']['p99']:.0f}, write p99 "
+              f"{c['write_us']['p99']:.0f}), misses {c['miss_rate'] * 100:.2f} % "
+              f"(empty loop {c['empty_miss_rate'] * 100:.2f} %), miss ratio {c['miss_ratio']:.2f}, "
+              f"segment {c['segment_reason']}")
 
 
 def report(r: dict) -> None:

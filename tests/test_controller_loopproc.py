@@ -9,6 +9,8 @@ import os
 import signal
 import time
 
+import pytest
+
 from conftest import zquery
 from test_controller_cell import CELL, LOCKSTEP, segment, status
 
@@ -31,9 +33,12 @@ def one_segment(start_service, zsession, *controller_args):
     return reply, st
 
 
-def test_lockstep_segment_is_the_same_with_the_loop_in_its_own_process(start_service, zsession):
-    split, st = one_segment(start_service, zsession, *SPLIT)
-    assert st["loop_process"] != st["pid"], st
+@pytest.mark.parametrize("exchange", ["shm", "socket"])
+def test_lockstep_segment_is_the_same_with_the_loop_in_its_own_process(start_service, zsession, exchange):
+    split, st = one_segment(start_service, zsession, *SPLIT,
+                            "--set", f'controller.realtime.loop_exchange="{exchange}"')
+    assert st["loop_process"] != st["pid"] and st["loop_exchange"] == exchange, st
+    assert st.get("exchange_fallbacks", 0) == 0, st     # every tick's record went through shared memory
     single, _ = one_segment(start_service, zsession)
     assert split["reason"] == "surface_reached" and split["ok"], split
     diff = {k: (split["figures"].get(k), single["figures"].get(k)) for k in set(split["figures"]) | set(single["figures"])
@@ -50,6 +55,7 @@ def test_wall_clock_loop_process_runs_and_its_death_stops_the_controller(start_s
     st = status(zsession)
     assert st["pacer_cycles"] >= 500 and st["loop_process"] != st["pid"], st
     assert st["commands_written"] > 0 and st["pairs_forwarded"] > 0, st
+    assert st["loop_exchange"] == "shm" and st["exchange_fallbacks"] == 0, st      # the default
     os.kill(st["loop_process"], signal.SIGKILL)
     ctl.proc.wait(20)                       # the bus side sees the loop go and stops, as a failure
     assert not ctl.alive() and ctl.proc.returncode != 0

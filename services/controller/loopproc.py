@@ -5,16 +5,24 @@ controller's process shares the GIL with its loop (issue 19: that is what
 kept the loop's p99 at 70-250 us and let a 4 MB query stall it). Here the
 loop runs ``ControllerCore`` (core.py) in a child process that has no Zenoh
 session at all; the bus-facing process keeps the session, the simhw
-backend's subscriptions and command writer, and the queryables, and the two
-exchange plain messages over one socket pair:
+backend's subscriptions and command writer, and the queryables. What
+crosses between them (``controller.realtime.loop_exchange``):
+
+- ``"shm"`` (the default): the arm states and each tick's command,
+  ctl/state and ctl/event through shared memory (exchange.py: a seqlock
+  slot the loop reads on its own thread, a ring the bus side drains, a
+  pipe byte to wake the reader); the rest, below, over the socket pair;
+- ``"socket"``: everything as plain messages over one socket pair:
 
 - bus -> loop: each new arm state pair (sent from the Zenoh callback that
   completes it, with its arrival number and time), setpoints (already
   validated), e-stops, lcfa's liveliness, segment and move jobs, and the
   runtime's rejection counters of the arm state keys when they change;
 - loop -> bus: one message per tick (its command pair, ctl/event and
-  ctl/state messages and job replies: one pickle, one write), ctl/stats
-  once a second, and a status snapshot every 0.1 s.
+  ctl/state messages and job replies: one pickle, one write), each
+  second's raw timing window (the bus side summarises it into ctl/stats:
+  numpy's percentiles would hold the loop's GIL), and a status snapshot
+  every 0.1 s.
 
 The child is forked in ``prepare`` (before the Zenoh session opens, so it
 holds no Zenoh thread and inherits the realtime settings). In the child a
@@ -34,6 +42,7 @@ from __future__ import annotations
 import logging
 import multiprocessing
 import os
+import select
 import signal
 import threading
 import time
@@ -45,28 +54,20 @@ from decompgrind.shared.settings import SettingsError
 
 from . import safety
 from .core import ArmPair, ControllerCore, Job
+from .exchange import Exchange, command_from_record, command_record
 
 log = logging.getLogger("decompgrind.controller")
 STATUS_EVERY_S = 0.1
 
-_child: tuple[Any, Connection] | None = None   # (the forked loop process, its pipe)
+_child: tuple[Any, Connection, Exchange | None] | None = None   # (the loop process, its socket, shared memory)
 
 
 # --- the child: the loop ----------------------------------------------------------
 
-class _Sink:
-    """A publisher stand-in for service.Stats in the child: its messages go to the bus."""
-
-    def __init__(self, send):
-        self.send = send
-
-    def put(self, msg: dict) -> None:
-        self.send(("stats", msg))
-
-
 class LoopSide:
-    def __init__(self, cfg: dict, clock: str, conn: Connection):
+    def __init__(self, cfg: dict, clock: str, conn: Connection, exchange: Exchange | None = None):
         self.cfg, self.clock, self.conn = cfg, clock, conn
+        self.exchange = exchange           # None: the arm states and each tick's output cross the socket
         self.core = ControllerCore(cfg, clock)
         self.period = cfg["period_s"]
         self.rejected: dict[str, int] = {}
@@ -120,22 +121,59 @@ class LoopSide:
             self.pair_cond.notify_all()
         inbox.close()
 
+    def latest_pair(self) -> ArmPair | None:
+        """The latest pair: from shared memory, read on the loop's own thread, or
+        as the reader thread last set it."""
+        if self.exchange is not None:
+            got = self.exchange.read_states()
+            if got is not None:
+                self.pair = ArmPair.from_msgs(*got)
+        return self.pair
+
+    def wait_pair(self, seen: int | None, timeout_s: float) -> ArmPair | None:
+        """Lockstep: wait until a pair other than arrival ``seen`` came (or the timeout, or stopping)."""
+        if self.exchange is None:
+            with self.pair_cond:
+                def ready() -> bool:
+                    return self.stopping.is_set() or (self.pair is not None and self.pair.arrival != seen)
+                self.pair_cond.wait_for(ready, timeout_s)
+                return self.pair
+        fd = self.exchange.state_r
+        deadline = time.monotonic() + timeout_s
+        while True:
+            pair = self.latest_pair()
+            left = deadline - time.monotonic()
+            if self.stopping.is_set() or (pair is not None and pair.arrival != seen) or left <= 0:
+                return pair
+            if select.select([fd], [], [], left)[0]:
+                try:
+                    os.read(fd, 65536)     # the pokes; the slot holds the pair
+                except BlockingIOError:
+                    pass
+
     def publish(self, out) -> None:
-        """One tick's output as one message (one pickle, one write)."""
+        """One tick's output as one message: a record in shared memory, or one
+        pickle and one write on the socket (replies always: they are rare, and
+        may be large)."""
         cmd = out.command                  # a CommandPair: the bus side hands it to the backend's write
         answered: tuple = ()
         if out.replies:
             with self.jobs_lock:
                 answered = tuple((self.jobs.pop(job, -1), reply, error) for job, reply, error in out.replies)
             out.replies = []
-        if cmd is not None or out.events or out.state is not None or answered:
-            self.send(("out", cmd, out.events, out.state, answered))
+        if cmd is None and not out.events and out.state is None and not answered:
+            return
+        if (self.exchange is not None and not answered
+                and self.exchange.put_out((command_record(cmd), out.events, out.state))):
+            return
+        self.send(("out", cmd, out.events, out.state, answered))
 
     def run(self) -> None:
         from .telemetry import Stats     # the same per-second summary as the single-process loop
         reader = threading.Thread(target=self.read, daemon=True, name="loop-reader")
         reader.start()
-        stats = Stats(_Sink(self.send), self.period)
+        # each second's raw window goes to the bus side, which summarises it (numpy) off this GIL
+        stats = Stats(None, self.period, forward=lambda window: self.send(("stats", window)))
         realtime.freeze_gc()
         rt = self.cfg["realtime"]
         if self.clock == "wall" and rt["loop_above_zenoh"]:
@@ -160,6 +198,9 @@ class LoopSide:
         if pacer is not None:
             st.update({"pacer_cycles": pacer.cycles, "deadline_misses": pacer.misses})
         st["loop_process"] = os.getpid()
+        st["loop_exchange"] = "socket" if self.exchange is None else "shm"
+        if self.exchange is not None:
+            st["exchange_fallbacks"] = self.exchange.fallbacks
         self.send(("status", st))
         return now + STATUS_EVERY_S
 
@@ -169,10 +210,12 @@ class LoopSide:
         while not self.stopping.is_set():
             start, cpu0 = time.perf_counter(), time.thread_time()
             now = time.monotonic()
-            out = self.core.update(now, self.period, self.pair)
+            out = self.core.update(now, self.period, self.latest_pair())
+            p0 = time.perf_counter()
             self.publish(out)
-            if out.command is not None:
-                stats.add(time.perf_counter() - start, time.thread_time() - cpu0, late, 0.0)
+            if out.command is not None:      # "write": the hand-off to the bus process
+                end = time.perf_counter()
+                stats.add(end - start, time.thread_time() - cpu0, late, end - p0)
             stats.maybe_flush(now, self.core.t_cell, pacer.misses, pacer.cycles, self.core.summary())
             next_status = self._status(now, next_status, pacer)
             late = pacer.wait()
@@ -181,11 +224,7 @@ class LoopSide:
         wait_s = self.cfg["lockstep_setpoint_wait_s"]
         seen, next_status = None, 0.0
         while not self.stopping.is_set():
-            with self.pair_cond:
-                def ready(last: int | None = seen) -> bool:
-                    return self.stopping.is_set() or (self.pair is not None and self.pair.arrival != last)
-                self.pair_cond.wait_for(ready, 0.05)
-                pair = self.pair
+            pair = self.wait_pair(seen, 0.05)
             seen = pair.arrival if pair is not None else None
             start, cpu0 = time.perf_counter(), time.thread_time()
             now = time.monotonic()
@@ -201,12 +240,15 @@ class LoopSide:
             next_status = self._status(now, next_status)
 
 
-def _child_main(cfg: dict, clock: str, conn: Connection, parent_end: Connection) -> None:
+def _child_main(cfg: dict, clock: str, conn: Connection, parent_end: Connection,
+                exchange: Exchange | None) -> None:
     parent_end.close()
+    if exchange is not None:
+        exchange.close_fds(exchange.state_w, exchange.out_r)     # the bus side's ends
     signal.signal(signal.SIGINT, signal.SIG_IGN)      # the bus side stops us (or its end of the socket does)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     try:
-        LoopSide(cfg, clock, conn).run()
+        LoopSide(cfg, clock, conn, exchange).run()
     except Exception:
         log.exception("controller loop process failed")
         os._exit(1)
@@ -222,11 +264,14 @@ def start(settings: dict) -> None:
                             "(the UR backend's arms live in the loop's own process)")
     ctx = multiprocessing.get_context("fork")
     bus_end, loop_end = ctx.Pipe(duplex=True)
-    proc = ctx.Process(target=_child_main, args=(cfg, settings["clock"], loop_end, bus_end),
+    exchange = Exchange() if cfg["realtime"]["loop_exchange"] == "shm" else None
+    proc = ctx.Process(target=_child_main, args=(cfg, settings["clock"], loop_end, bus_end, exchange),
                        name="controller-loop", daemon=True)
     proc.start()
     loop_end.close()
-    _child = (proc, bus_end)
+    if exchange is not None:
+        exchange.close_fds(exchange.state_r, exchange.out_w)     # the loop side's ends
+    _child = (proc, bus_end, exchange)
 
 
 # --- the parent: the bus ----------------------------------------------------------
@@ -234,10 +279,10 @@ def start(settings: dict) -> None:
 class BusSide:
     """The controller's bus-facing process around the loop process."""
 
-    def __init__(self, node, proc: multiprocessing.Process, conn: Connection):
+    def __init__(self, node, proc: multiprocessing.Process, conn: Connection, exchange: Exchange | None = None):
         from .backends.simhw import SimhwBackend
         from .settings import check_settings
-        self.node, self.proc, self.conn = node, proc, conn
+        self.node, self.proc, self.conn, self.exchange = node, proc, conn, exchange
         self.cfg = cfg = node.cfg
         check_settings(cfg)
         self.send_lock = threading.Lock()
@@ -252,7 +297,8 @@ class BusSide:
         self.next_job = 0
         self.jobs_lock = threading.Lock()
         self.loop_status: dict[str, Any] = {}
-        self.stats_last: dict = {}
+        from .telemetry import Stats
+        self.stats = Stats(self.pub_stats, cfg["period_s"])     # summarises the loop's windows here
         self.forwarded = 0
         self.loop_died = False
 
@@ -275,7 +321,10 @@ class BusSide:
                     return
                 sent[0] = arrival                   # this state completed a pair: hand it on at once, in order
                 try:
-                    self.send(("arms", pair[0], pair[1], arrival, wall))
+                    if self.exchange is not None:   # lockstep's loop waits for each pair: poke it
+                        self.exchange.put_states(pair[0], pair[1], arrival, wall, self.node.clock == "lockstep")
+                    else:
+                        self.send(("arms", pair[0], pair[1], arrival, wall))
                     self.forwarded += 1
                 except OSError:
                     pass
@@ -304,35 +353,51 @@ class BusSide:
 
     def status(self) -> dict:
         out = dict(self.loop_status)
-        out.update({"stats": self.stats_last, "backend": self.cfg["backend"],
+        out.update({"stats": self.stats.last, "backend": self.cfg["backend"],
                     "capabilities": self.backend.capabilities.to_dict(), "pairs_forwarded": self.forwarded})
         out.update(self.backend.status())
         return out
 
     # -- the bus process's own threads
+    def _out(self, cmd, events: list, state: dict | None, answered) -> None:
+        if cmd is not None:
+            self.backend.write(time.monotonic(), cmd)
+        for msg in events:
+            self.pub_event.put(msg)
+        if state is not None:
+            self.pub_state.put(state)
+        for job_id, reply, error in answered:
+            with self.jobs_lock:
+                waiter = self.waiting.pop(job_id, None)
+            if waiter is not None:
+                waiter[1].extend((reply, error))
+                waiter[0].set()
+
+    def _drain_ring(self) -> None:
+        assert self.exchange is not None
+        self.exchange.drain_out_pipe()
+        for cmd, events, state in self.exchange.take_out():
+            self._out(command_from_record(cmd), events, state, ())
+
     def _receive(self) -> None:
-        """Everything the loop sends: commands out, messages published, replies answered."""
+        """Everything the loop sends: commands out, messages published, replies
+        answered. The ring first: the loop put its records there before anything
+        it sent on the socket after them."""
+        from multiprocessing.connection import wait
+        ring = self.exchange.out_r if self.exchange is not None else None
         try:
             while True:
+                if ring is not None:
+                    ready = wait([self.conn, ring])
+                    self._drain_ring()
+                    if self.conn not in ready:
+                        continue
                 item = self.conn.recv()
                 what = item[0]
                 if what == "out":
-                    _, cmd, events, state, answered = item
-                    if cmd is not None:
-                        self.backend.write(time.monotonic(), cmd)
-                    for msg in events:
-                        self.pub_event.put(msg)
-                    if state is not None:
-                        self.pub_state.put(state)
-                    for job_id, reply, error in answered:
-                        with self.jobs_lock:
-                            waiter = self.waiting.pop(job_id, None)
-                        if waiter is not None:
-                            waiter[1].extend((reply, error))
-                            waiter[0].set()
+                    self._out(*item[1:])
                 elif what == "stats":
-                    self.stats_last = item[1]
-                    self.pub_stats.put(item[1])
+                    self.stats.jobs.put(item[1])
                 elif what == "status":
                     self.loop_status = item[1]
         except (EOFError, OSError):
@@ -384,6 +449,7 @@ class BusSide:
             if self.proc.is_alive():
                 self.proc.kill()
             self.backend.disconnect()
+            self.stats.close()
             with self.jobs_lock:
                 for done, slot in self.waiting.values():
                     slot.extend((None, "controller stopped"))

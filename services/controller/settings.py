@@ -148,13 +148,19 @@ DEFAULTS = {
                  "gil_switch_interval_s": 0.0002, "write_thread": True,
                  # the loop in a process of its own, off the GIL of the one that talks to Zenoh
                  # (loopproc.py; simhw backend only)
-                 "loop_process": False},
+                 "loop_process": False,
+                 # how the loop process and the bus process exchange states, commands and
+                 # messages: "shm" (shared memory, exchange.py) or "socket" (a socket pair)
+                 "loop_exchange": "shm"},
     # The arms' own state is a fault (the job ends, both arms brake, new jobs
     # are refused) while an arm reports a protective stop, a state is rejected,
     # or a pose is this far outside limits.*_workspace; it clears once the
     # arms have been healthy for clear_s (docs/reliability.md, "Arm faults").
     "arm_fault": {"state_margin_m": 0.05, "clear_s": 0.2},
 }
+
+
+LOOP_EXCHANGES = ("shm", "socket")
 
 
 def switch_interval_ok(value: Any) -> bool:
@@ -178,6 +184,9 @@ def check_settings(cfg: Mapping[str, Any]) -> None:
         lo, hi = cfg["limits"][f"{arm}_workspace_min_m"], cfg["limits"][f"{arm}_workspace_max_m"]
         if len(lo) != 3 or len(hi) != 3 or any(a >= b for a, b in zip(lo, hi)):
             raise SettingsError(f"controller.limits.{arm}_workspace_*: expected [X, Y, Z] with min < max")
+    if cfg["realtime"].get("loop_exchange", "shm") not in LOOP_EXCHANGES:
+        raise SettingsError(f"controller.realtime.loop_exchange: expected one of {', '.join(LOOP_EXCHANGES)}, "
+                            f"got {cfg['realtime']['loop_exchange']!r}")
     if not switch_interval_ok(cfg["realtime"]["gil_switch_interval_s"]):
         raise SettingsError("controller.realtime.gil_switch_interval_s: expected 0 (CPython's default) "
                             f"or seconds up to 0.1, got {cfg['realtime']['gil_switch_interval_s']!r}")

@@ -19,9 +19,12 @@ from decompgrind.shared import realtime
 
 class Stats:
     """Per-cycle compute time and wake-up lateness, summarised once a second
-    on a helper thread (percentiles cost more than a cycle's budget)."""
+    on a helper thread (percentiles cost more than a cycle's budget).
+    ``forward``: no thread here; each second's raw window goes to
+    ``forward(window)`` instead, for ``summarise`` on another process's
+    thread (the loop process: numpy there would hold the loop's GIL)."""
 
-    def __init__(self, publisher, period_s: float, capacity: int = 8192):
+    def __init__(self, publisher, period_s: float, capacity: int = 8192, forward=None):
         self.pub, self.period = publisher, period_s
         self.capacity = capacity
         self.compute = array("d", bytes(8 * capacity))
@@ -33,8 +36,10 @@ class Stats:
         self.misses_at_start = 0
         self.jobs: queue.SimpleQueue = queue.SimpleQueue()
         self.last: dict = {}
-        self.thread = threading.Thread(target=self._work, daemon=True, name="ctl-stats")
-        self.thread.start()
+        self.forward = forward
+        if forward is None:
+            self.thread = threading.Thread(target=self._work, daemon=True, name="ctl-stats")
+            self.thread.start()
 
     def add(self, compute_s: float, cpu_s: float, late_s: float, write_s: float) -> None:
         """One cycle: wall time of its work, CPU time of the loop's thread for
@@ -52,29 +57,35 @@ class Stats:
         if now - self.window_start < 1.0:
             return
         n = self.n
-        self.jobs.put((self.compute[:n], self.cpu[:n], self.late[:n], self.write[:n], now - self.window_start,
-                       misses - self.misses_at_start, t_cell, misses, cycles, extra))
+        window = (self.compute[:n], self.cpu[:n], self.late[:n], self.write[:n], now - self.window_start,
+                  misses - self.misses_at_start, t_cell, misses, cycles, extra)
+        if self.forward is not None:
+            self.forward(window)
+        else:
+            self.jobs.put(window)
         self.n, self.window_start, self.misses_at_start = 0, now, misses
+
+    def summarise(self, window: tuple) -> dict:
+        """One ``ctl/stats`` message from a window ``maybe_flush`` made."""
+        compute, cpu, late, write, seconds, misses, t_cell, total_misses, cycles, extra = window
+        n = len(compute)
+        # numpy on the raw buffers: this thread holds the GIL for as short a time as possible
+        cpt, cpu_us, lat, write_us = (realtime.percentiles(np.frombuffer(a, dtype=np.float64) * 1e6)
+                                      for a in (compute, cpu, late, write))
+        msg = {"t": t_cell, "window_s": seconds, "cycles": n, "period_s": self.period,
+               "compute_us": cpt, "cpu_us": cpu_us, "lateness_us": lat, "write_us": write_us,
+               "deadline_misses": misses,
+               "miss_rate": misses / n if n else 0.0, "total_misses": total_misses,
+               "total_cycles": cycles, **extra}
+        return {k: ({kk: (vv if math.isfinite(vv) else 0.0) for kk, vv in v.items()} if isinstance(v, dict) else v)
+                for k, v in msg.items()}
 
     def _work(self) -> None:
         while True:
             job = self.jobs.get()
             if job is None:
                 return
-            compute, cpu, late, write, window, misses, t_cell, total_misses, cycles, extra = job
-            n = len(compute)
-            # numpy on the raw buffers: this thread holds the GIL the loop
-            # needs for as short a time as possible
-            cpt, cpu_us, lat, write_us = (realtime.percentiles(np.frombuffer(a, dtype=np.float64) * 1e6)
-                                          for a in (compute, cpu, late, write))
-            msg = {"t": t_cell, "window_s": window, "cycles": n, "period_s": self.period,
-                   "compute_us": cpt, "cpu_us": cpu_us, "lateness_us": lat, "write_us": write_us,
-                   "deadline_misses": misses,
-                   "miss_rate": misses / n if n else 0.0, "total_misses": total_misses,
-                   "total_cycles": cycles, **extra}
-            msg = {k: ({kk: (vv if math.isfinite(vv) else 0.0) for kk, vv in v.items()} if isinstance(v, dict) else v)
-                   for k, v in msg.items()}
-            self.last = msg
+            msg = self.last = self.summarise(job)
             try:
                 self.pub.put(msg)
             except Exception:   # session closing
