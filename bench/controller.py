@@ -29,7 +29,10 @@ and reports each (``conditions``) with the load average before it: ``hogs``
 with two CPU-bound processes (``while True: pass``) beside the cell,
 ``flood`` with another process sending issue 19's query bomb (a 4.2 MB
 msgpack array of 4.19 M empty arrays) to ``controller/status`` 4 times a
-second from a session without the payload limits. ``--fifo P`` runs both
+second from a session without the payload limits. ``--variant "SETTINGS"``
+(repeatable, with ``--conditions``) measures each condition once per
+variant, in turn, before the next condition: an A/B side by side in one
+run. ``--fifo P`` runs both
 loops under SCHED_FIFO priority P (root or CAP_SYS_NICE; both processes
 get the same; the controller's loop thread, and so the empty loop, run at
 P + 1, above the controller's Zenoh threads).

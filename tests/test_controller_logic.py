@@ -491,7 +491,9 @@ def test_prepare_shortens_the_gil_switch_interval_for_the_loop():
     from decompgrind.services.controller.service import prepare
     before = sys.getswitchinterval()
     try:
-        got = prepare({"controller": settings()})
+        # the loop in this process: prepare would otherwise fork the loop process
+        single = settings(realtime={**DEFAULTS["realtime"], "loop_process": False})
+        got = prepare({"controller": single})
         assert got["gil_switch_interval_s"] == pytest.approx(settings()["realtime"]["gil_switch_interval_s"])
         assert sys.getswitchinterval() == pytest.approx(got["gil_switch_interval_s"]) and got["gil_switch_interval_s"] < before
     finally:

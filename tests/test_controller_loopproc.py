@@ -14,7 +14,8 @@ import pytest
 from conftest import zquery
 from test_controller_cell import CELL, LOCKSTEP, segment, status
 
-SPLIT = ("--set", "controller.realtime.loop_process=true")
+SPLIT = ("--set", "controller.realtime.loop_process=true")       # the default, said here
+SINGLE = ("--set", "controller.realtime.loop_process=false")
 
 
 def one_segment(start_service, zsession, *controller_args):
@@ -39,7 +40,8 @@ def test_lockstep_segment_is_the_same_with_the_loop_in_its_own_process(start_ser
                             "--set", f'controller.realtime.loop_exchange="{exchange}"')
     assert st["loop_process"] != st["pid"] and st["loop_exchange"] == exchange, st
     assert st.get("exchange_fallbacks", 0) == 0, st     # every tick's record went through shared memory
-    single, _ = one_segment(start_service, zsession)
+    single, st = one_segment(start_service, zsession, *SINGLE)
+    assert "loop_process" not in st, st
     assert split["reason"] == "surface_reached" and split["ok"], split
     diff = {k: (split["figures"].get(k), single["figures"].get(k)) for k in set(split["figures"]) | set(single["figures"])
             if split["figures"].get(k) != single["figures"].get(k)}

@@ -259,9 +259,6 @@ def start(settings: dict) -> None:
     """Fork the loop process (from ``prepare``, before Zenoh starts any thread)."""
     global _child
     cfg = settings["controller"]
-    if cfg["backend"] != "simhw":
-        raise SettingsError("controller.realtime.loop_process: only with backend = simhw "
-                            "(the UR backend's arms live in the loop's own process)")
     ctx = multiprocessing.get_context("fork")
     bus_end, loop_end = ctx.Pipe(duplex=True)
     exchange = Exchange() if cfg["realtime"]["loop_exchange"] == "shm" else None
@@ -399,7 +396,10 @@ class BusSide:
                 elif what == "stats":
                     self.stats.jobs.put(item[1])
                 elif what == "status":
+                    # a snapshot every 0.1 s from the loop's own thread: the
+                    # systemd watchdog's proof that the loop cycles
                     self.loop_status = item[1]
+                    self.node.progress()
         except (EOFError, OSError):
             pass
         if not self.node.stopping.is_set():

@@ -25,8 +25,9 @@ One loop for every clock and backend (ros2_control's read / update / write):
   the simulated cell keeps it. An arm fault (protective stop, a state out of
   range or rejected by the runtime) latches until the arms are healthy
   again (supervisor.py).
-- ``controller.realtime.loop_process``: the loop runs in a process of its
-  own, forked in ``prepare`` (loopproc.py); this process keeps the bus.
+- ``controller.realtime.loop_process`` (default on, simhw backend): the
+  loop runs in a process of its own, forked in ``prepare`` (loopproc.py);
+  this process keeps the bus. The UR backend's loop stays here.
 """
 from __future__ import annotations
 
@@ -54,10 +55,16 @@ def prepare(cfg: dict) -> dict:
     # a bad value is refused by check_settings, with its name, once the node is up
     got["gil_switch_interval_s"] = realtime.gil_switch_interval(si if switch_interval_ok(si) else 0.0)
     log.info("realtime: %s", got)
-    if rt.get("loop_process"):
+    if uses_loop_process(cfg["controller"]):
         from . import loopproc     # the loop in a process of its own, forked before Zenoh starts
         loopproc.start(cfg)
     return got
+
+
+def uses_loop_process(cfg: dict) -> bool:
+    """``realtime.loop_process`` applies to the simhw backend; the UR backend's
+    arms are read and written by the loop itself, in the controller's process."""
+    return bool(cfg["realtime"].get("loop_process")) and cfg["backend"] == "simhw"
 
 
 class Controller:
@@ -184,7 +191,7 @@ class Controller:
 
 
 def run(node: Node) -> None:
-    if node.cfg["realtime"].get("loop_process"):
+    if uses_loop_process(node.cfg):
         from . import loopproc
         return loopproc.run(node)
     Controller(node).run()

@@ -147,8 +147,9 @@ DEFAULTS = {
     "realtime": {"fifo_priority": 0, "cpus": [], "mlockall": False, "loop_above_zenoh": True,
                  "gil_switch_interval_s": 0.0002, "write_thread": True,
                  # the loop in a process of its own, off the GIL of the one that talks to Zenoh
-                 # (loopproc.py; simhw backend only)
-                 "loop_process": False,
+                 # (loopproc.py); with the simhw backend only: the UR backend's arms (ur_rtde)
+                 # live in the loop's own process, so its loop stays in the controller's
+                 "loop_process": True,
                  # how the loop process and the bus process exchange states, commands and
                  # messages: "shm" (shared memory, exchange.py) or "socket" (a socket pair)
                  "loop_exchange": "shm"},
