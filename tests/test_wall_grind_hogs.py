@@ -3,7 +3,11 @@
 load every wall-clock episode used to abort at its first ``ctl/move`` with
 ``peer_lost`` (commands stale after 50 ms: the loop shared its GIL with
 every Zenoh callback); the loop now runs in a process of its own
-(``controller.realtime.loop_process``).
+(``controller.realtime.loop_process``), and the arms host's services run
+on SCHED_FIFO as deployed (controller and simhw 80; lcfa 70, which here
+shares the machine: on a loaded VM without it, the policy's setpoints went
+stale and without FIFO for the loops, simhw's commands did; realtime
+degrades to normal scheduling with a warning where it is not allowed).
 
 Slow (a whole DecompGrind loop on the wall clock, minutes), and it needs a
 trained WP-T policy: ``DECOMPGRIND_WALL_GRIND_MODEL=path.pt``, or the newest
@@ -22,6 +26,8 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).with_name("decompgrind")
 HOG = "while True: pass"
+REALTIME = ("--set", "controller.realtime.fifo_priority=80", "--set", "simhw.realtime.fifo_priority=80",
+            "--set", "lcfa.fifo_priority=70")
 
 
 def wp_t_policy() -> Path:
@@ -41,7 +47,7 @@ def test_wall_clock_grind_completes_beside_two_cpu_hogs():
     hogs = [subprocess.Popen([sys.executable, "-c", HOG]) for _ in range(2)]
     try:
         proc = subprocess.run([str(BIN), "grind", "--workpiece", "WP-S1", "--method", "proposed", "--clock", "wall",
-                               "--model", str(model), "--json"],
+                               "--model", str(model), "--json", *REALTIME],
                               cwd=REPO, capture_output=True, text=True, timeout=1800)
     finally:
         for h in hogs:
