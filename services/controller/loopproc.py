@@ -26,7 +26,8 @@ crosses between them (``controller.realtime.loop_exchange``):
 
 The child is forked in ``prepare`` (before the Zenoh session opens, so it
 holds no Zenoh thread and inherits the realtime settings). In the child a
-reader thread feeds the core's inbox and the latest pair; the loop thread
+reader thread feeds the core's inbox (and, over the socket, the latest
+pair; from shared memory the loop thread reads the pair itself); the loop thread
 paces (wall) or waits for each new pair (lockstep) and calls
 ``core.update`` exactly as the single-process loop does, so a lockstep run
 takes the same decisions in the same order: the core is the same, and
