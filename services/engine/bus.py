@@ -77,13 +77,20 @@ class LocalBus:
 
 
 class LocalPublisher:
-    __slots__ = ("rel", "bus")
+    """``LocalBus.put`` for one key, without the lookup: it holds the key's
+    live subscriber list (later subscriptions land in it) and the taps."""
+    __slots__ = ("rel", "bus", "subscribers", "taps")
 
     def __init__(self, bus: LocalBus, rel: str):
         self.bus, self.rel = bus, rel
+        self.subscribers = bus.subscribers[rel]
+        self.taps = bus.taps
 
     def put(self, msg: dict) -> None:
-        self.bus.put(self.rel, msg)
+        for deliver in self.subscribers:
+            deliver(msg)
+        for tap in self.taps:
+            tap(self.rel, msg)
 
 
 class LocalNode(Node):
@@ -115,12 +122,14 @@ class LocalNode(Node):
         if raw:
             raise ValueError(f"subscribe({rel!r}, raw=True): the in-process bus has no raw subscriptions; use LocalBus.taps")
 
+        received, reject = self.received, self.reject
+
         def deliver(msg: dict) -> None:
-            self.received[rel] += 1
+            received[rel] += 1
             try:
                 callback(msg)
             except BadMessage as exc:
-                self.reject(rel, str(exc))
+                reject(rel, str(exc))
         self.bus.subscribers[rel].append(deliver)
 
     def serve(self, rel: str, handler: Callable[[dict], dict], schema: str | None = None) -> None:

@@ -177,7 +177,7 @@ class Arm:
 
     __slots__ = ("mass", "damping", "brake", "rot_rate", "y_rate",
                  "x0", "x1", "v0", "v1", "y", "q", "braked",
-                 "_target_rv", "_target_q", "_settled")
+                 "_target_rv", "_target_q", "_settled", "_rv", "_rv_of")
 
     def __init__(self, mass: float, damping: float, brake: float, rot_rate: float, y_rate: float):
         self.mass, self.damping, self.brake = mass, damping, brake
@@ -191,6 +191,7 @@ class Arm:
         rv = (float(pose[3]), float(pose[4]), float(pose[5]))
         self.q = quat_from_rotvec(rv)
         self._target_rv, self._target_q, self._settled = rv, self.q, True
+        self._rv_of = None        # the q whose rotation vector _rv is (see pose)
         self.braked = False
 
     def step(self, u0: float, u1: float, f0: float, f1: float, dt: float) -> None:
@@ -225,5 +226,9 @@ class Arm:
         return self._settled
 
     def pose(self) -> list[float]:
-        rx, ry, rz = quat_to_rotvec(self.q)
+        # q is replaced, never changed in place, whenever the arm turns: its
+        # rotation vector is computed once per orientation, not every tick
+        if self._rv_of is not self.q:
+            self._rv, self._rv_of = quat_to_rotvec(self.q), self.q
+        rx, ry, rz = self._rv
         return [self.x0, self.y, self.x1, rx, ry, rz]

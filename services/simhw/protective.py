@@ -59,6 +59,11 @@ class Protection:
     def gate(self, cmd_leader, cmd_follower):
         """The commands the step may apply: None (brake) for a stopped arm
         and for a command no drive could follow (which stops the arm)."""
+        lim = self.command_force_n
+        if (not self.reasons and cmd_leader is not None and cmd_follower is not None
+                and abs(cmd_leader.u0) <= lim and abs(cmd_leader.u1) <= lim
+                and abs(cmd_follower.u0) <= lim and abs(cmd_follower.u1) <= lim):
+            return cmd_leader, cmd_follower      # the 1 kHz case: both arms free, both commands within the limit
         out = []
         for arm, cmd in zip(ARMS, (cmd_leader, cmd_follower)):
             if cmd is not None and arm not in self.reasons:
@@ -84,7 +89,9 @@ class Protection:
             why = f"tool force {f:.1f} N over {self.force_n} N"
         elif not v <= self.speed:
             why = f"tool speed {v:.3f} m/s over {self.speed} m/s"
-        else:
+        elif not (self.lo[0] <= here[0] <= self.hi[0] and self.lo[1] <= here[1] <= self.hi[1]
+                  and self.lo[2] <= here[2] <= self.hi[2]):
+            # outside the box (or not finite): which axis, and whether moving further out
             for axis in range(3):
                 p, moved = here[axis], here[axis] - before[axis]
                 if (p < self.lo[axis] and moved < 0.0) or (p > self.hi[axis] and moved > 0.0) or not math.isfinite(p):
