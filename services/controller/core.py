@@ -163,7 +163,8 @@ class Inbox:
         self.cfg = settings
         self.monotonic = monotonic
         self.waker: Callable[[], None] = lambda: None
-        self._cond = threading.Condition()
+        self._lock = threading.RLock()
+        self._cond = threading.Condition(self._lock)     # take() holds the lock itself: no Python-level __enter__ per tick
         self._estops: list[str] = []
         self._jobs: list[Job] = []
         self._setpoint: Setpoint | None = None
@@ -218,7 +219,7 @@ class Inbox:
 
     # -- from the loop
     def take(self) -> Taken:
-        with self._cond:
+        with self._lock:
             taken = Taken(self._estops, self._jobs, self._setpoint if self._setpoint_new else None,
                           self._alive, self._reset, self._timed_out)
             self._estops, self._jobs = [], []

@@ -107,14 +107,17 @@ class ArmMonitor:
                           tuple(float(v) + margin for v in lim[f"{arm}_workspace_max_m"]))
                     for arm in ("leader", "follower")}
         self.clear_s = float(af["clear_s"])
-        self._rejected: dict[str, int] | None = None     # counts at the last check
+        self._rejected: tuple[int, int] | None = None     # counts of ARM_STATE_KEYS at the last check
         self._last_problem = -math.inf
 
     def _arm(self, name: str, arm: Arm) -> str | None:
         if arm.protective:
             return f"{name} protective stop: {arm.protective}"
         lo, hi = self.box[name]
-        for i, p in enumerate(arm.pose[:3]):
+        pose = arm.pose
+        if lo[0] <= pose[0] <= hi[0] and lo[1] <= pose[1] <= hi[1] and lo[2] <= pose[2] <= hi[2]:
+            return None
+        for i, p in enumerate(pose[:3]):
             if not lo[i] <= p <= hi[i]:           # NaN included
                 return f"{name} state {'XYZ'[i]} = {p:.4f} m outside [{lo[i]:.3f}, {hi[i]:.3f}]"
         return None
@@ -122,10 +125,11 @@ class ArmMonitor:
     def check(self, leader: Arm | None, follower: Arm | None, rejected: Mapping[str, int],
               last_rejection: Mapping[str, str], wall_now: float) -> str | None:
         problem = None
-        counts = {key: rejected.get(key, 0) for key in ARM_STATE_KEYS}
-        if self._rejected is not None:          # what was rejected before the first check is not ours
-            for key in ARM_STATE_KEYS:
-                if counts[key] > self._rejected[key]:
+        counts = (rejected.get(ARM_STATE_KEYS[0], 0), rejected.get(ARM_STATE_KEYS[1], 0))
+        before = self._rejected
+        if before is not None and counts != before:     # what was rejected before the first check is not ours
+            for key, now, then in zip(ARM_STATE_KEYS, counts, before):
+                if now > then:
                     problem = f"{key} rejected: {last_rejection.get(key, '')}"
                     break
         self._rejected = counts

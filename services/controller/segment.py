@@ -130,13 +130,13 @@ class Figures:
         }
 
 
-@dataclass
+@dataclass(slots=True)
 class Event:
     kind: str
     detail: str = ""
 
 
-@dataclass
+@dataclass(slots=True)
 class StepResult:
     commands: Commands
     events: list[Event] = field(default_factory=list)
@@ -146,7 +146,7 @@ class StepResult:
     lead_limited: bool = False          # the policy's reference was bounded this cycle
 
 
-@dataclass
+@dataclass(slots=True)
 class PolicyView:
     """What the supervisor tells a policy segment each step."""
     fresh: bool            # the setpoint in Inputs may be used

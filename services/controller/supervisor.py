@@ -30,7 +30,7 @@ class Refused(Exception):
     """A request the controller cannot start (the text says why)."""
 
 
-@dataclass
+@dataclass(slots=True)
 class Cycle:
     """What one step produced: commands to send, events to publish, and the
     reply of the job that just finished (with its kind: segment or move)."""
