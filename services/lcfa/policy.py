@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -61,7 +62,7 @@ class Policy:
         self.decimator.reset()
         self.engine.reset()
 
-    def push(self, seq: int, z: np.ndarray) -> Output | None:
+    def push(self, seq: int, z: Sequence[float]) -> Output | None:
         """One follower state (validated, finite); a setpoint at policy steps."""
         step = self.decimator.push(seq, z)
         if step is None:

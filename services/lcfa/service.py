@@ -20,8 +20,6 @@ from __future__ import annotations
 import logging
 import threading
 
-import numpy as np
-
 from decompgrind.shared import realtime
 from decompgrind.shared.codec import BadMessage
 from decompgrind.shared.runtime import Node
@@ -67,7 +65,7 @@ class LcfaServer:
         self.policy, self.reason = load_policy(cfg)
         self.lockstep = node.clock == "lockstep"
         self.last_seq: int | None = None
-        self.last_z: np.ndarray | None = None
+        self.last_z: tuple[float, ...] | None = None
         self.published = 0
         self._lock = threading.Lock()
         self.pub = node.publisher("lcfa/setpoint")
@@ -85,7 +83,7 @@ class LcfaServer:
                 # a re-sent lockstep tick carries the same state (only its t may
                 # have been charged); the same seq with another state is a new
                 # stream: the cell was reset while its tick 0 was waiting
-                if np.array_equal(z, self.last_z):
+                if z == self.last_z:
                     raise BadMessage(f"seq {seq}: duplicate follower state")
                 if self.policy is not None:
                     self.policy.reset()

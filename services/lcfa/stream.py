@@ -17,7 +17,9 @@ the preprocessing it was trained on:
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
+from operator import add
 
 import numpy as np
 
@@ -26,10 +28,11 @@ import numpy as np
 MIRROR = np.array([1.0, 1.0, 1.0, 1.0, -1.0, -1.0])
 
 
-def arm_z(msg: dict) -> np.ndarray:
-    """z = [x0, x1, dx0, dx1, f0, f1] of a validated ArmState message."""
+def arm_z(msg: dict) -> tuple[float, ...]:
+    """z = (x0, x1, dx0, dx1, f0, f1) of a validated ArmState message (plain
+    floats: the 1 kHz path builds no array per state)."""
     x, dx, f = msg["x"], msg["dx"], msg["f"]
-    return np.array([x[0], x[1], dx[0], dx[1], f[0], f[1]], dtype=np.float64)
+    return (x[0], x[1], dx[0], dx[1], f[0], f[1])
 
 
 @dataclass(frozen=True)
@@ -49,7 +52,9 @@ class Decimator:
             raise ValueError(f"phase must be in [0, {decimation}), got {phase}")
         self.decimation, self.phase = decimation, phase
         self.last_seq: int | None = None
-        self._sum = np.zeros(6)
+        # the running sum in plain floats: the same IEEE additions numpy makes,
+        # without an array operation per 1 kHz state
+        self._sum = [0.0] * 6
         self._count = 0
         self._fresh = True
         self.breaks = 0       # sequence starts after the first (gaps, restarts)
@@ -57,22 +62,23 @@ class Decimator:
     def reset(self) -> None:
         """Forget the stream: the next step starts a new sequence."""
         self.last_seq = None
-        self._sum[:] = 0.0
+        self._sum = [0.0] * 6
         self._count = 0
         self._fresh = True
 
-    def push(self, seq: int, z: np.ndarray) -> PolicyInput | None:
+    def push(self, seq: int, z: Sequence[float]) -> PolicyInput | None:
+        """One state z (6 numbers); the policy step's input at a policy tick."""
         last = self.last_seq
         if last is not None and (seq <= last or seq - last > self.decimation):
             self.reset()
             self.breaks += 1
         self.last_seq = seq
-        self._sum += z
+        self._sum = list(map(add, self._sum, z))
         self._count += 1
         if seq % self.decimation != self.phase:
             return None
-        out = PolicyInput(seq, self._sum / self._count, self._fresh)
-        self._sum[:] = 0.0
+        out = PolicyInput(seq, np.array(self._sum) / self._count, self._fresh)
+        self._sum = [0.0] * 6
         self._count = 0
         self._fresh = False
         return out
@@ -82,7 +88,7 @@ def decimate(seqs: np.ndarray, zs: np.ndarray, decimation: int, phase: int = 0) 
     """Run a whole recorded stream (in arrival order) through a Decimator."""
     dec = Decimator(decimation, phase)
     out = []
-    for seq, z in zip(seqs.tolist(), zs):
+    for seq, z in zip(seqs.tolist(), np.asarray(zs, dtype=np.float64).tolist()):
         step = dec.push(seq, z)
         if step is not None:
             out.append(step)
