@@ -22,8 +22,13 @@
   Zenoh (lockstep_policy_realtime_factor), and inprocess_cpu_realtime_factor
   (simulated seconds per CPU second of the engine's process: what one free
   core gives on a loaded machine); inprocess.policy_2x64: the same policy
-  segment with a 2 x 64 LSTM (the cell's cost without the paper-size step). load_average: os.getloadavg() before and
-  after.
+  segment with a 2 x 64 LSTM (the cell's cost without the paper-size step).
+  Every segment over Zenoh also gives cpu_s (the CPU its processes, router,
+  simhw, controller, lcfa and this client, spent on it, from /proc) and
+  cpu_realtime_factor, so that the in-process / bus ratio is also given per
+  CPU second (inprocess_vs_lockstep_{policy,speed}_cpu): on a loaded machine
+  the wall-clock factors are the neighbours' as much as ours.
+  load_average: os.getloadavg() before and after.
 - observation_s: compute of one observation, the default tour of captures
   (ray casting, noise, frames) on WP-E1 with two cuts. Goal <= 1 s.
 """
@@ -139,6 +144,7 @@ def _segment_figures(sim_s: float, wall_s: float, cpu_s: float | None, ticks: in
 
 
 def lockstep_with_controller(request: dict = SPEED_SEGMENT, model: str | None = None) -> dict:
+    from decompgrind.bench.recorder import cpu_seconds
     from decompgrind.services.launcher.procset import ProcessSet
     from decompgrind.shared import keys
     from decompgrind.shared.runtime import query
@@ -151,14 +157,20 @@ def lockstep_with_controller(request: dict = SPEED_SEGMENT, model: str | None = 
             k = lambda rel: keys.key(cell.cell, rel)
             query(s, k("hw/reset"), {"workpiece": "WP-S1", "seed": 0}, 30.0)
             before = query(s, k("simhw/status"), {}, 10.0)
-            t0 = time.perf_counter()
+            pids = {name: cell.pid(name) for name in cell.services}
+            cpu0 = {name: cpu_seconds(pid) for name, pid in pids.items() if pid is not None}
+            t0, c0 = time.perf_counter(), time.process_time()
             reply = query(s, k("ctl/segment"), request, 600.0)
-            wall = time.perf_counter() - t0
+            wall, client = time.perf_counter() - t0, time.process_time() - c0
+            cpu = {name: cpu_seconds(pids[name]) - c for name, c in cpu0.items()}
             after = query(s, k("simhw/status"), {}, 10.0)
     finally:
         cell.stop()
-    return _segment_figures(after["sim_time_s"] - before["sim_time_s"], wall, None, after["tick"] - before["tick"],
-                            reply)
+    # the CPU the cell's processes (router, simhw, controller, lcfa) and this client spent on the segment
+    out = _segment_figures(after["sim_time_s"] - before["sim_time_s"], wall, sum(cpu.values()) + client,
+                           after["tick"] - before["tick"], reply)
+    out["cpu_s_by_process"] = {**cpu, "client": client}
+    return out
 
 
 def inprocess_segment(request: dict = SPEED_SEGMENT, model: str | None = None) -> dict:
@@ -223,19 +235,27 @@ def main(argv: list[str] | None = None) -> int:
         result.update({"inprocess_realtime_factor": local["policy"]["realtime_factor"],
                        "inprocess_cpu_realtime_factor": local["policy"]["cpu_realtime_factor"],
                        "inprocess_speed_realtime_factor": local["speed"]["realtime_factor"],
+                       "inprocess_speed_cpu_realtime_factor": local["speed"]["cpu_realtime_factor"],
                        "inprocess": local})
         if not args.no_bus:
             try:
                 ctl = lockstep_with_controller()
                 result.update({"lockstep_realtime_factor": ctl["realtime_factor"], "lockstep_loop": "controller",
-                               "lockstep_controller": ctl})
+                               "lockstep_cpu_realtime_factor": ctl["cpu_realtime_factor"],
+                               "lockstep_controller": ctl,
+                               "inprocess_vs_lockstep_speed": local["speed"]["realtime_factor"] / ctl["realtime_factor"],
+                               "inprocess_vs_lockstep_speed_cpu": local["speed"]["cpu_realtime_factor"]
+                               / ctl["cpu_realtime_factor"]})
             except Exception as exc:   # report what failed; the player figure still comes
                 result.update({"lockstep_realtime_factor": None, "lockstep_controller_error": repr(exc)})
             try:
                 pol = lockstep_with_controller(POLICY_SEGMENT, policy)
                 result.update({"lockstep_policy_realtime_factor": pol["realtime_factor"], "lockstep_policy": pol,
+                               "lockstep_policy_cpu_realtime_factor": pol["cpu_realtime_factor"],
                                "inprocess_vs_lockstep_policy": local["policy"]["realtime_factor"]
-                               / pol["realtime_factor"]})
+                               / pol["realtime_factor"],
+                               "inprocess_vs_lockstep_policy_cpu": local["policy"]["cpu_realtime_factor"]
+                               / pol["cpu_realtime_factor"]})
             except Exception as exc:
                 result.update({"lockstep_policy_realtime_factor": None, "lockstep_policy_error": repr(exc)})
             player = lockstep_with_player(args.ticks)
@@ -264,14 +284,18 @@ def main(argv: list[str] | None = None) -> int:
         if not args.no_bus and result.get("lockstep_policy"):
             v = result["lockstep_policy"]
             print(f"lockstep over Zenoh, policy segment: {v['realtime_factor']:.2f}x real time "
-                  f"({v['sim_s']:.2f} s in {v['wall_s']:.2f} s; {v['reason']}); in-process / bus "
-                  f"{result['inprocess_vs_lockstep_policy']:.1f}x")
+                  f"({v['sim_s']:.2f} s in {v['wall_s']:.2f} s wall, {v['cpu_s']:.2f} s CPU of its processes: "
+                  f"{v['cpu_realtime_factor']:.2f}x per CPU second; {v['reason']}); in-process / bus "
+                  f"{result['inprocess_vs_lockstep_policy']:.1f}x wall, "
+                  f"{result['inprocess_vs_lockstep_policy_cpu']:.1f}x per CPU second")
         if not args.no_bus:
             print(f"lockstep over Zenoh, {result.get('lockstep_loop')} in the loop: "
                   f"{result['lockstep_realtime_factor']:.2f}x real time (goal >= 2)")
             if "lockstep_controller" in result:
                 c = result["lockstep_controller"]
-                print(f"  controller segment: {c['sim_s']:.2f} s simulated in {c['wall_s']:.2f} s ({c['reason']})")
+                print(f"  controller segment: {c['sim_s']:.2f} s simulated in {c['wall_s']:.2f} s wall, "
+                      f"{c['cpu_s']:.2f} s CPU of its processes ({c['cpu_realtime_factor']:.2f}x per CPU second; "
+                      f"{c['reason']})")
             elif "lockstep_controller_error" in result:
                 print(f"  controller run failed: {result['lockstep_controller_error']}")
             print(f"  scripted player: {result['lockstep_player_realtime_factor']:.2f}x real time")
