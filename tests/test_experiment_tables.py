@@ -199,3 +199,16 @@ def test_train_seed_reaches_every_policy_training():
     assert training_args(plain) == EXPERIMENT_TRAINING
     seeded = argparse.Namespace(hidden=None, layers=None, epochs=150, patience=None, train_seed=2)
     assert training_args(seeded) == EXPERIMENT_TRAINING + ["--epochs", "150", "--seed", "2"]
+
+
+def test_the_summary_gives_the_wall_time_of_the_runs_behind_the_tables_by_engine(tmp_path):
+    from decompgrind.services.sequencer.experiment import Experiment
+    exp = Experiment(out=tmp_path, assets=None, reps=2, tables_only=True, say=lambda _t: None)
+    # a run from before the in-process engine names none: it is the bus's
+    exp.save_run("rq2", {**run("demo-speed-1", "WP-S1", 0, 5.3, protocol="single"), "wall_s": 5.25})
+    exp.save_run("rq2", {**run("demo-speed-1", "WP-S1", 1, 5.3, protocol="single"), "wall_s": 0.5,
+                         "engine": "inprocess"})
+    exp.study("rq2")
+    timing = exp.timing["rq2"]
+    assert timing["tables"] == {"bus": {"runs": 1, "wall_s": 5.25}, "inprocess": {"runs": 1, "wall_s": 0.5}}
+    assert timing["episodes"] == 0 and timing["engine"] == "bus"        # --tables-only ran nothing

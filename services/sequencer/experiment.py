@@ -180,6 +180,8 @@ class Experiment:
     force: bool = False             # run policies whose stored closed-loop evaluation failed
     engine: str = "bus"             # bus: a process set over Zenoh; inprocess: services/engine
     jobs: int = 1                   # in-process engines running episodes side by side
+    # per study: the engine, the episodes this invocation ran and their wall time (the summary's _meta)
+    timing: dict = field(default_factory=dict)
 
     def runs_dir(self, rq: str) -> Path:
         return self.out / "runs" / rq
@@ -270,6 +272,8 @@ class Experiment:
             shared = next((k for k in groups if k), "wp-t")
             groups.setdefault(shared, []).extend(groups.pop(""))
         total, done, started = len(pending), 0, time.monotonic()
+        timing = self.timing.setdefault(study.name, {"engine": self.engine, "jobs": self.jobs, "episodes": 0,
+                                                     "wall_s": 0.0, "episode_wall_s": 0.0})
         for model_set, items in groups.items():
             # a group of methods that need no policy trains none (lcfa then serves nothing)
             needs_policy = any(methods.get(m).needs_policy for m, _w, _s in items)
@@ -301,12 +305,29 @@ class Experiment:
                 res["wall_s"] = wall_s
                 self.save_run(study.name, res)
                 done += 1
+                timing["episodes"] += 1
+                timing["episode_wall_s"] += wall_s
+                timing["wall_s"] = time.monotonic() - started      # the episodes (and their saving), no training
                 eta = (time.monotonic() - started) / done * (total - done)
                 err = res.get("final_error")
                 self.say(f"{label}: {res['end']}, {res['execution_time_s']:.1f} s, error "
                          f"{'-' if err is None else f'{err:.3f}'}, in-limit "
                          f"{100 * res['in_limit_segment_ratio']:.0f} % (wall {res['wall_s']:.0f} s, "
                          f"ETA {eta / 60:.0f} min)")
+
+    def note_tables_wall(self, rq: str, runs: list[dict]) -> None:
+        """The wall time of the runs behind a study's tables, by the engine that
+        made each, and, where results go elsewhere than the repository's
+        results/, that of the same episodes stored there (the bus engine's
+        reference runs): the two engines' wall time side by side."""
+        timing = self.timing.setdefault(rq, {"engine": self.engine, "jobs": self.jobs, "episodes": 0,
+                                             "wall_s": 0.0, "episode_wall_s": 0.0})
+        timing["tables"] = wall_by_engine(runs)
+        stored = REPO_ROOT / "results" / "runs" / rq
+        if stored.is_dir() and stored.resolve() != self.runs_dir(rq).resolve():
+            files = [stored / f"{r['method']}__{r['workpiece']}__s{r['seed']}.json" for r in runs]
+            timing["stored_results"] = {"dir": str(stored),
+                                        **wall_by_engine([json.loads(f.read_text()) for f in files if f.exists()])}
 
     def options(self, method: methods.Method, workpiece: str, targets: dict[str, float] | None) -> dict:
         out: dict = {}
@@ -352,6 +373,7 @@ class Experiment:
             self.say(f"[{name}] left out of the tables, stale: "
                      + ", ".join(f"{r['method']}/{r['workpiece']}/s{r['seed']} ({w})" for r, w in zip(runs, why) if w))
             runs = [r for r, w in zip(runs, why) if not w]
+        self.note_tables_wall(name, runs)
         summary = tables_for(study, runs, self.out, targets)
         from . import figures
         figures.for_study(study, runs, self.out, self.runs_dir(name))
@@ -448,6 +470,17 @@ def training_args(args: argparse.Namespace) -> list[str]:
     return out
 
 
+def wall_by_engine(runs: list[dict]) -> dict:
+    """{engine: {"runs": n, "wall_s": total}} of stored runs (runs from before
+    the in-process engine say no engine: they are the bus's)."""
+    out: dict[str, dict] = {}
+    for r in runs:
+        e = out.setdefault(r.get("engine", "bus"), {"runs": 0, "wall_s": 0.0})
+        e["runs"] += 1
+        e["wall_s"] += float(r.get("wall_s") or 0.0)
+    return out
+
+
 def main(argv: list[str]) -> int:
     if argv[:1] == ["lcfa"]:      # the LCFA reliability study over training seeds
         from decompgrind.services.lcfa import reliability
@@ -524,9 +557,18 @@ def main(argv: list[str]) -> int:
     old = json.loads(summary_file.read_text()) if summary_file.exists() else {}
     old.update(json_ready(summary))
     from decompgrind.shared.provenance import git_commit
+    # per study: the latest invocation's engine and wall time (studies not run now keep theirs)
+    studies = {**old.get("_meta", {}).get("studies", {}), **exp.timing}
     old["_meta"] = {"reps": args.reps, "clock": clock, "engine": args.engine, "jobs": args.jobs,
                     "overrides": overrides, "train_args": train_args,
-                    "git_commit": git_commit(), "code": str(REPO_ROOT), "wall_s": time.monotonic() - started}
+                    "git_commit": git_commit(), "code": str(REPO_ROOT), "wall_s": time.monotonic() - started,
+                    "studies": json_ready(studies)}
     summary_file.write_text(json.dumps(old, indent=1))
+    for rq, t in exp.timing.items():
+        line = f"[{rq}] {t['episodes']} episodes on the {t['engine']} engine: {t['wall_s']:.1f} s wall"
+        ref = t.get("stored_results", {})
+        line += "".join(f"; stored in {ref['dir']}: {v['runs']} of the same on the {e} engine, {v['wall_s']:.1f} s"
+                        for e, v in ref.items() if e != "dir")
+        say(line)
     say(f"done in {(time.monotonic() - started) / 60:.1f} min; tables and figures in {exp.out}")
     return 0
