@@ -57,6 +57,24 @@ def test_a_move_runs_on_the_cell_clock(engine):
     assert reply["ok"] and reply["t"] == pytest.approx(engine.sim.cell.t, abs=2e-3) and reply["t"] > 0
 
 
+def test_ctl_state_is_built_only_while_someone_hears_it(engine):
+    engine.query("hw/reset", {"workpiece": "WP-S1", "seed": 0})
+    pose = list(engine.sim.cell.safe_pose())
+    pose[0] += 0.005
+    engine.query("ctl/move", {"pose": pose})
+    assert engine.controller.core.state_wanted is False        # nobody subscribed: no record built
+    heard: list[dict] = []
+    undo = engine.subscribe("ctl/state", heard.append)
+    try:
+        cycles = engine.controller.core.cycles
+        pose[0] -= 0.005
+        engine.query("ctl/move", {"pose": pose})
+    finally:
+        undo()
+    assert len(heard) == engine.controller.core.cycles - cycles > 0     # one per commanded tick
+    assert heard[-1]["t"] == pytest.approx(engine.sim.cell.t, abs=2e-3)
+
+
 def test_inprocess_is_lockstep_only():
     with pytest.raises(ValueError, match="lockstep"):
         InprocessSession(clock="wall")

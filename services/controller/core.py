@@ -294,6 +294,9 @@ class ControllerCore:
         self.sup = Supervisor(settings, clock)
         self.inbox = Inbox(settings, monotonic)
         self.state_every = max(1, int(settings["state_every"]))
+        # a loop whose ctl/state nobody hears (the in-process engine without a
+        # recorder) turns this off: the record is then not built at all
+        self.state_wanted = True
         self.cycles = 0                      # ticks commanded
         self.events = 0                      # events emitted
         self.t_cell = 0.0
@@ -530,7 +533,7 @@ class ControllerCore:
         for e in cyc.events:
             self._event(out, e.kind, e.detail, segment)
         self.cycles += 1
-        if self.cycles % self.state_every == 0:
+        if self.state_wanted and self.cycles % self.state_every == 0:
             job = self.sup.job
             msg: dict[str, Any] = {"t": tc, "seq": seq, "mode": cyc.mode, "z_f": follower.z(), "z_l": c.z_l}
             if job is not None and hasattr(job, "plane"):

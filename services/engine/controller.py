@@ -64,6 +64,7 @@ class InprocessController:
 
     def update(self) -> None:
         core = self.core
+        core.state_wanted = bool(self.pub_state.subscribers or self.pub_state.taps)
         out = core.update(time.monotonic(), self.period, self.arms)
         if out.wait_setpoint is not None:
             self._emit(out)

@@ -142,7 +142,8 @@ class Cell:
         brakes that arm: it decelerates to rest and holds, ``stopped``."""
         i = self.noise.take()
         buf = self.noise.buf
-        cmd_leader, cmd_follower = self.protection.gate(cmd_leader, cmd_follower)
+        protection = self.protection
+        cmd_leader, cmd_follower = protection.gate(cmd_leader, cmd_follower)
         leader, follower = self.leader, self.follower
         leader.braked = self.estopped or cmd_leader is None
         follower.braked = self.estopped or cmd_follower is None
@@ -172,11 +173,11 @@ class Cell:
         self.belt_noise = self._belt_a * self.belt_noise + self._belt_c * buf[i + 12]
         self._update_contact(buf[i + 13])
         self.k += 1
-        self.protection.check("leader", leader, self.hand)
-        self.protection.check("follower", follower, (self.fn, self.ft))
+        protection.check("leader", leader, self.hand)
+        protection.check("follower", follower, (self.fn, self.ft))
         states = self._emit(i)
-        if self.protection.active:
-            self.protection.annotate(states)
+        if protection.reasons:
+            protection.annotate(states)
         return states
 
     def _update_contact(self, w_abs: float) -> None:
