@@ -219,3 +219,16 @@ def test_training_seeds_give_each_learned_method_one_policy_per_seed(tmp_path, m
     table = tables_for(STUDIES["rq2"], runs, tmp_path, None)
     assert "250.5 +- 50.0 [pol sd 50.0 over 2]" in (tmp_path / "table_simple_grinding.md").read_text()
     assert table["cells"]["proposed"]["WP-S2"]["n"] == 4
+
+
+def test_the_summary_gives_the_wall_time_of_the_runs_behind_the_tables_by_engine(tmp_path):
+    from decompgrind.services.sequencer.experiment import Experiment
+    exp = Experiment(out=tmp_path, assets=None, reps=2, tables_only=True, say=lambda _t: None)
+    # a run from before the in-process engine names none: it is the bus's
+    exp.save_run("rq2", {**run("demo-speed-1", "WP-S1", 0, 5.3, protocol="single"), "wall_s": 5.25})
+    exp.save_run("rq2", {**run("demo-speed-1", "WP-S1", 1, 5.3, protocol="single"), "wall_s": 0.5,
+                         "engine": "inprocess"})
+    exp.study("rq2")
+    timing = exp.timing["rq2"]
+    assert timing["tables"] == {"bus": {"runs": 1, "wall_s": 5.25}, "inprocess": {"runs": 1, "wall_s": 0.5}}
+    assert timing["episodes"] == 0 and timing["engine"] == "bus"        # --tables-only ran nothing

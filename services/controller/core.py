@@ -163,7 +163,8 @@ class Inbox:
         self.cfg = settings
         self.monotonic = monotonic
         self.waker: Callable[[], None] = lambda: None
-        self._cond = threading.Condition()
+        self._lock = threading.RLock()
+        self._cond = threading.Condition(self._lock)     # take() holds the lock itself: no Python-level __enter__ per tick
         self._estops: list[str] = []
         self._jobs: list[Job] = []
         self._setpoint: Setpoint | None = None
@@ -218,7 +219,7 @@ class Inbox:
 
     # -- from the loop
     def take(self) -> Taken:
-        with self._cond:
+        with self._lock:
             taken = Taken(self._estops, self._jobs, self._setpoint if self._setpoint_new else None,
                           self._alive, self._reset, self._timed_out)
             self._estops, self._jobs = [], []
@@ -293,6 +294,9 @@ class ControllerCore:
         self.sup = Supervisor(settings, clock)
         self.inbox = Inbox(settings, monotonic)
         self.state_every = max(1, int(settings["state_every"]))
+        # a loop whose ctl/state nobody hears (the in-process engine without a
+        # recorder) turns this off: the record is then not built at all
+        self.state_wanted = True
         self.cycles = 0                      # ticks commanded
         self.events = 0                      # events emitted
         self.t_cell = 0.0
@@ -529,7 +533,7 @@ class ControllerCore:
         for e in cyc.events:
             self._event(out, e.kind, e.detail, segment)
         self.cycles += 1
-        if self.cycles % self.state_every == 0:
+        if self.state_wanted and self.cycles % self.state_every == 0:
             job = self.sup.job
             msg: dict[str, Any] = {"t": tc, "seq": seq, "mode": cyc.mode, "z_f": follower.z(), "z_l": c.z_l}
             if job is not None and hasattr(job, "plane"):
