@@ -31,13 +31,14 @@ def state(seq: int, rng: np.random.Generator) -> dict:
             "f": [-8.0 + rng.normal(), 4.0 + 0.5 * rng.normal()], "pose": [-0.01, 0.0, 0.0, 0.0, 0.0, 0.0]}
 
 
-def small_checkpoint(path, seed: int = 0, out_range: float = 50.0) -> str:
+def small_checkpoint(path, seed: int = 0, out_range: float = 50.0, settings: dict | None = None) -> str:
     torch.manual_seed(seed)
     net = LCFANet(Architecture(hidden=24, layers=2))
     norm = Normalization(in_mean=np.array([-0.01, 0, 1e-3, 0, -8, 4]), in_std=np.array([0.01, 1e-3, 1e-3, 1e-3, 2, 1]),
                          out_mean=np.array([0, 0, 0, 0, 8.0, -4.0]), out_std=np.array([1e-3, 1e-3, 1e-3, 1e-3, 1, 1]), zl_std=np.ones(6),
                          skip=np.array([1.0, 0.0, 1.0, 0.0, 0.0, 0.0]))
-    model.save_checkpoint(path, net, norm, np.full(6, -out_range), np.full(6, out_range), {"decimation": 50}, [])
+    model.save_checkpoint(path, net, norm, np.full(6, -out_range), np.full(6, out_range),
+                          settings or {"decimation": 50}, [])
     return str(path)
 
 
@@ -79,8 +80,23 @@ def test_policy_suppresses_non_finite_and_clips_out_of_range(tmp_path):
     policy.engine = Broken()
     assert policy.push(550, arm_z(state(550, rng))) is None
     assert policy.suppressed == 1
-    with pytest.raises(ValueError, match="trained at decimation 50, served at 25"):
-        Policy(ck, device="cpu", decimation=25)
+
+
+def test_policy_is_served_at_the_rate_it_was_trained_at_whatever_the_tick(tmp_path):
+    """The rate is decimation x period: simhw's 1 kHz policy at decimation 50
+    is the UR's 500 Hz one at decimation 25 (both 20 Hz)."""
+    legacy = model.load_checkpoint(small_checkpoint(tmp_path / "legacy.pt"))     # no period: 1 kHz demonstrations
+    assert Policy(legacy, device="cpu", decimation=25, period_s=0.002).decimator.decimation == 25
+    with pytest.raises(ValueError, match=r"legacy\.pt: trained at 20 Hz \(decimation 50 x 1 ms\), "
+                                         r"served at 40 Hz \(decimation 25 x 1 ms\): the policy would run at the wrong rate"):
+        Policy(legacy, device="cpu", decimation=25)
+    ur = model.load_checkpoint(small_checkpoint(tmp_path / "ur.pt", settings={"decimation": 25, "period_s": 0.002}))
+    Policy(ur, device="cpu", decimation=50, period_s=0.001)
+    with pytest.raises(ValueError, match=r"trained at 20 Hz \(decimation 25 x 2 ms\), served at 10 Hz"):
+        Policy(ur, device="cpu", decimation=50, period_s=0.002)
+    for bad in (0.0, -0.001, math.nan, "0.002"):
+        with pytest.raises(ValueError, match="lcfa.period_s must be a positive number of seconds"):
+            Policy(ur, device="cpu", decimation=25, period_s=bad)
 
 
 # --- the service over Zenoh ------------------------------------------------------
@@ -133,7 +149,7 @@ def test_service_answers_each_policy_tick_like_the_offline_policy(tmp_path, rout
 
 
 def test_unusable_model_settings_give_a_reason(tmp_path):
-    base = {"device": "cpu", "decimation": 50, "clip_margin": 0.1}
+    base = {"device": "cpu", "decimation": 50, "clip_margin": 0.1, "period_s": 0.001}
     (tmp_path / "broken.pt").write_bytes(b"garbage")
     for setting, reason in (("", "no model configured"), ("models/does-not-exist.pt", "does not exist"),
                             (str(tmp_path / "broken.pt"), "broken.pt: not a readable checkpoint")):
@@ -142,7 +158,10 @@ def test_unusable_model_settings_give_a_reason(tmp_path):
     policy, why = load_policy({**base, "model": small_checkpoint(tmp_path / "ok.pt")})
     assert policy is not None and why == ""
     policy, why = load_policy({**base, "model": str(tmp_path / "ok.pt"), "decimation": 20})
-    assert policy is None and "trained at decimation 50, served at 20" in why
+    assert policy is None and "trained at 20 Hz (decimation 50 x 1 ms), served at 50 Hz" in why and "\n" not in why
+    # the ur backend's settings (ursim's controller_overrides): the same 20 Hz at 500 Hz
+    policy, why = load_policy({**base, "model": str(tmp_path / "ok.pt"), "decimation": 25, "period_s": 0.002})
+    assert policy is not None and why == "", why
 
 
 def test_service_without_a_usable_model_stays_up_and_silent(tmp_path, router, start_service, zsession):

@@ -56,7 +56,7 @@ def test_checkpoint_names_its_recordings_commit_and_settings(trained, recordings
     ck = model.load_checkpoint(path)
     assert ck.model_id == result["model_id"]
     assert sorted(r["sha256"] for r in ck.recordings) == sorted(provenance.sha256_file(p) for p in recordings)
-    assert ck.settings["window"] == 10 and ck.settings["decimation"] == 50
+    assert ck.settings["window"] == 10 and ck.settings["decimation"] == 50 and ck.settings["period_s"] == 0.001
     assert ck.git_commit == provenance.git_commit() or ck.git_commit.startswith(provenance.git_commit().split("-")[0])
     assert ck.training["best_epoch"] >= 1 and ck.training["val_loss"] == pytest.approx(result["val_loss"])
 

@@ -28,7 +28,8 @@ def test_rtde_up_sim_arms_ur_runs_ursim_and_the_controller_on_the_ur_backend():
     assert cfg["backend"] == "ur" and cfg["period_s"] == 0.002 and cfg["decimation"] == 25
     assert (cfg["ur"]["leader_host"], cfg["ur"]["follower_host"]) == (URSIM["leader_host"], URSIM["follower_host"])
     assert cfg["ur"]["watchdog_hz"] == 50.0                        # the user's own --set still wins
-    assert settings.load("lcfa", None, a.set)["lcfa"]["decimation"] == 25
+    lcfa = settings.load("lcfa", None, a.set)["lcfa"]
+    assert lcfa["decimation"] == 25 and lcfa["period_s"] == 0.002     # the same 20 Hz policy step
 
 
 def test_rtde_up_ursim_hosts_follow_the_ursim_settings():

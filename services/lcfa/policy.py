@@ -33,12 +33,38 @@ class Output:
     fresh: bool              # the recurrent state was reset before this step
 
 
+# a checkpoint that does not say its control period was trained before
+# training recorded it: every such policy learnt from simhw's 1 kHz demonstrations
+UNRECORDED_PERIOD_S = 0.001
+
+
+def step_period(decimation: int, period_s: float) -> float:
+    """The policy's step period (s): control ticks per step x the tick."""
+    return decimation * period_s
+
+
+def check_rate(ckpt: Checkpoint, decimation: int, period_s: float) -> None:
+    """Refuse to serve a policy at another rate than it was trained at. The
+    rate is what the policy learnt (one step = 50 ms of the demonstration),
+    not the decimation: a 1 kHz policy at decimation 50 is the same 20 Hz
+    policy as at decimation 25 on the UR's 500 Hz."""
+    if not (isinstance(period_s, (int, float)) and math.isfinite(period_s) and period_s > 0):
+        raise ValueError(f"lcfa.period_s must be a positive number of seconds, got {period_s!r}")
+    trained_dec = ckpt.settings.get("decimation")
+    if trained_dec is None:
+        return
+    trained_period = float(ckpt.settings.get("period_s", UNRECORDED_PERIOD_S))
+    trained, served = step_period(trained_dec, trained_period), step_period(decimation, period_s)
+    if abs(trained - served) > 1e-9 * max(trained, served):
+        raise ValueError(f"{ckpt.path}: trained at {1 / trained:g} Hz (decimation {trained_dec} x "
+                         f"{trained_period * 1e3:g} ms), served at {1 / served:g} Hz (decimation {decimation} x "
+                         f"{period_s * 1e3:g} ms): the policy would run at the wrong rate")
+
+
 class Policy:
-    def __init__(self, ckpt: Checkpoint, device: str = "auto", decimation: int = 50, clip_margin: float = 0.1):
-        trained = ckpt.settings.get("decimation")
-        if trained is not None and trained != decimation:
-            raise ValueError(f"{ckpt.path}: trained at decimation {trained}, served at {decimation}: "
-                             "the policy would run at the wrong rate")
+    def __init__(self, ckpt: Checkpoint, device: str = "auto", decimation: int = 50, clip_margin: float = 0.1,
+                 period_s: float = UNRECORDED_PERIOD_S):
+        check_rate(ckpt, decimation, period_s)
         if not (math.isfinite(clip_margin) and clip_margin >= 0):
             raise ValueError(f"clip_margin must be a finite number >= 0, got {clip_margin}")
         self.ckpt = ckpt
@@ -46,6 +72,7 @@ class Policy:
         self.device = resolve_device(device)
         self.engine = make_step(ckpt.net, ckpt.norm, self.device)
         self.decimator = Decimator(decimation)
+        self.period_s = float(period_s)
         self.lo, self.hi = ckpt.clip_range(clip_margin)
         self.steps = 0
         self.resets = 0
@@ -54,8 +81,9 @@ class Policy:
         self._times: deque[float] = deque(maxlen=2000)
 
     @classmethod
-    def load(cls, path: str, device: str = "auto", decimation: int = 50, clip_margin: float = 0.1) -> "Policy":
-        return cls(load_checkpoint(path), device, decimation, clip_margin)
+    def load(cls, path: str, device: str = "auto", decimation: int = 50, clip_margin: float = 0.1,
+             period_s: float = UNRECORDED_PERIOD_S) -> "Policy":
+        return cls(load_checkpoint(path), device, decimation, clip_margin, period_s)
 
     def reset(self) -> None:
         self.decimator.reset()
@@ -88,6 +116,7 @@ class Policy:
         times = np.array(self._times) * 1e3 if self._times else None
         return {
             "model": self.model_id, "device": self.device, "decimation": self.decimator.decimation,
+            "period_s": self.period_s,
             "steps": self.steps, "resets": self.resets, "clipped": self.clipped, "suppressed": self.suppressed,
             "step_ms": None if times is None else {"median": float(np.median(times)),
                                                    "p99": float(np.percentile(times, 99)),

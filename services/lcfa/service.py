@@ -53,7 +53,7 @@ def load_policy(cfg: dict) -> tuple[Policy | None, str]:
     if not path.exists():
         return None, f"model file {path} does not exist (train one: decompgrind train --out {cfg['model']})"
     try:
-        return Policy.load(str(path), cfg["device"], cfg["decimation"], cfg["clip_margin"]), ""
+        return Policy.load(str(path), cfg["device"], cfg["decimation"], cfg["clip_margin"], cfg["period_s"]), ""
     except (CheckpointError, ValueError) as exc:
         return None, str(exc)
 

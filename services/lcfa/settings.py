@@ -9,6 +9,10 @@ DEFAULTS = {
     "fifo_priority": 0,        # SCHED_FIFO priority for the service (0: normal scheduling); the
                                # policy tick then is not preempted by the host's other work
     "decimation": 50,          # control ticks per policy step: 1 kHz / 50 = 20 Hz
+    # the control tick of the follower states (= controller.period_s: 1 kHz on
+    # simhw, 500 Hz on a UR). Training records it in the checkpoint, and the
+    # service refuses a policy whose rate (decimation x period) differs
+    "period_s": 0.001,
     "window": 20,              # n: policy steps of truncated back-propagation through time
     "hidden": 512,             # LSTM units per layer (paper: 512)
     "layers": 4,               # LSTM layers (paper: 4)

@@ -396,7 +396,7 @@ def run(args: argparse.Namespace) -> int:
     if tcfg.shift_mm > 0:   # the policy was trained to answer positions this much further out
         ds.output_lo[0] -= tcfg.shift_mm * 1e-3
         ds.output_hi[0] += tcfg.shift_mm * 1e-3
-    settings_used = {"decimation": lc["decimation"], "window": tcfg.window, "train": asdict(tcfg),
+    settings_used = {"decimation": lc["decimation"], "period_s": lc["period_s"], "window": tcfg.window, "train": asdict(tcfg),
                      "phases": pick(args.phases, tc["phases"]), "val_fraction": tc["val_fraction"],
                      "demonstrated_only": bool(args.demonstrated_only)}
     out_path = Path(args.out)

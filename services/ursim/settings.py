@@ -47,4 +47,5 @@ def controller_overrides(cfg: dict) -> list[str]:
         f"controller.ur.follower_base_to_world={list(map(float, cfg['follower_base_to_world']))!r}",
         f"controller.decimation={round(hz / 20)}",
         f"lcfa.decimation={round(hz / 20)}",
+        f"lcfa.period_s={1.0 / hz!r}",
     ]
