@@ -115,6 +115,17 @@ def start_service(router, tmp_path):
         svc.stop()
 
 
+def wait_for(predicate, timeout: float, what: str, poll: float = 0.05):
+    """``predicate()`` once it is truthy; TimeoutError naming ``what`` after ``timeout`` s."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(poll)
+    raise TimeoutError(f"{what} within {timeout} s")
+
+
 def zquery(session: zenoh.Session, key: str, request: dict | None = None, timeout: float = 10.0) -> dict:
     """Query and decode the first reply (raises on an error reply)."""
     from decompgrind.shared import runtime

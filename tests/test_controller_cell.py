@@ -222,19 +222,19 @@ def test_estop_stops_at_once_and_latches_through_a_reset_until_released(cell, zs
 
 SETPOINT_PUBLISHER = textwrap.dedent('''
     """Stands in for lcfa: holds grind/<cell>/alive/lcfa and answers every
-    follower state with seq % 50 == 0 with a leader pressing FORCE newtons."""
+    follower state with seq % DECIMATION == 0 with a leader pressing FORCE newtons."""
     import sys, time, threading
     import zenoh
     sys.path.insert(0, {repo!r})
     from decompgrind.shared import codec
-    endpoint, force, gap = sys.argv[1], float(sys.argv[2]), float(sys.argv[3])
+    endpoint, force, gap, decimation = sys.argv[1], float(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4])
     conf = zenoh.Config.from_file({repo!r} + "/deploy/zenoh/client.json5")
     conf.insert_json5("connect/endpoints", '["' + endpoint + '"]')
     with zenoh.open(conf) as s:
         pub = s.declare_publisher("grind/cell0/lcfa/setpoint", express=True, priority=zenoh.Priority.REAL_TIME)
         def on_state(sample):
             st = codec.decode(sample.payload.to_bytes())
-            if st["seq"] % 50:
+            if st["seq"] % decimation:
                 return
             x, dx, f = st["x"], st["dx"], st["f"]
             z = [x[0] + gap, 0.0, dx[0], 0.0, force, -f[1]]
@@ -254,9 +254,11 @@ def setpoint_publisher(router, tmp_path):
     script.write_text(SETPOINT_PUBLISHER.format(repo=str(REPO)))
     procs = []
 
-    def start(force: float, gap: float | None = None):
+    def start(force: float, gap: float | None = None, decimation: int = DEFAULTS["decimation"]):
+        """A leader pressing ``force`` N, ``gap`` m ahead (the static gap of
+        that force by default), at every ``decimation``-th follower state."""
         gap = law.static_gap(GAINS, force) if gap is None else gap
-        proc = subprocess.Popen([sys.executable, str(script), router, str(force), str(gap)],
+        proc = subprocess.Popen([sys.executable, str(script), router, str(force), str(gap), str(decimation)],
                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
         procs.append(proc)
         assert proc.stdout.readline().strip() == b"ready"

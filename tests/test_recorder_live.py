@@ -18,7 +18,7 @@ from pathlib import Path
 
 import zenoh
 
-from conftest import BIN, REPO, free_port, zquery
+from conftest import BIN, REPO, free_port, wait_for, zquery
 from decompgrind.bench.recorder import Traffic, encoded_batches, read_log
 from decompgrind.services.recorder import files
 from decompgrind.services.recorder.recording import Recorder
@@ -55,16 +55,6 @@ def stop_gracefully(proc: subprocess.Popen) -> None:
 
 def recorder_status(session) -> dict:
     return zquery(session, f"{CELL}/recorder/status", {}, 10)
-
-
-def wait_for(predicate, timeout: float, what: str, poll: float = 0.1):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(poll)
-    raise TimeoutError(f"{what} within {timeout} s")
 
 
 def by_key(pairs) -> dict[str, list[bytes]]:

@@ -20,17 +20,15 @@ import os
 import random
 import signal
 import socket
-import subprocess
-import sys
 import threading
 import time
 
 import pytest
 
-from conftest import REPO, zquery
+from conftest import wait_for, zquery
 from decompgrind.services.controller.settings import DEFAULTS
 from decompgrind.services.ursim.settings import DEFAULTS as URSIM, controller_overrides
-from test_controller_cell import SETPOINT_PUBLISHER, Tap
+from test_controller_cell import Tap, setpoint_publisher  # noqa: F401 (fixture)
 
 CELL = "grind/cell0"
 LIMIT = DEFAULTS["ft_limit_n"]
@@ -48,16 +46,6 @@ def dashboard(host: str, line: str, timeout: float = 5.0) -> str:
 
 def robot_status(host: str) -> dict:
     return json.loads(dashboard(host, "sim status"))
-
-
-def wait_for(predicate, timeout: float, what: str, poll: float = 0.02):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(poll)
-    raise TimeoutError(f"{what} within {timeout} s")
 
 
 class UrCell:
@@ -150,31 +138,15 @@ def test_rtde_demonstration_segment_on_wp_s1_reaches_the_surface_under_the_force
     assert "protective_stop" not in kinds and "fault" not in kinds, kinds
 
 
-@pytest.fixture
-def setpoints(router, tmp_path):
-    """A stand-in for lcfa answering every 25th follower state (20 Hz at 500 Hz)."""
-    script = tmp_path / "setpoints.py"
-    script.write_text(SETPOINT_PUBLISHER.format(repo=str(REPO)).replace('st["seq"] % 50', 'st["seq"] % 25'))
-    procs = []
-
-    def start(force: float, gap: float):
-        proc = subprocess.Popen([sys.executable, str(script), router, str(force), str(gap)],
-                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
-        procs.append(proc)
-        assert proc.stdout.readline().strip() == b"ready"
-        return proc
-    yield start
-    for proc in procs:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(5)
-
-
 @pytest.mark.slow
-def test_rtde_policy_segment_on_wp_s1_reaches_the_surface_under_the_force_limit(urcell, zsession, setpoints):
-    cell = urcell("WP-S1")
-    from decompgrind.services.controller import law
-    setpoints(3.0, law.static_gap(law.Gains.from_settings(DEFAULTS), 3.0))
+def test_rtde_policy_segment_on_wp_s1_reaches_the_surface_under_the_force_limit(urcell, zsession,
+                                                                                 setpoint_publisher):
+    # a setpoint older than 2 policy periods (0.1 s) is stale on the wall
+    # clock; on this loaded host the scripted lcfa's round trip took longer
+    # in 3 of 4 runs (stale_policy before contact). Like the 1 Hz watchdog,
+    # 0.5 s here: this test is about the contact, test_controller_* about staleness
+    cell = urcell("WP-S1", "controller.stale_policy_periods=10.0")
+    setpoint_publisher(3.0, decimation=25)          # 20 Hz at the UR's 500 Hz
     wait_for(lambda: zquery(zsession, f"{CELL}/controller/status")["lcfa_alive"], 20, "lcfa's token")
     reply = zquery(zsession, f"{CELL}/ctl/segment", {"id": "pol", "method": "policy",
                    "plane": [0.0, 0.0, 19.5], "timeout_s": 90.0, "lead_mm": 20.0}, 240)

@@ -24,9 +24,14 @@ DEFAULTS = {
     "leader_base_to_world": [0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
     "follower_base_to_world": [0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
     "leader_model": "UR3", "follower_model": "UR5",
-    # a loop that wakes late runs the cycles it owes (the plant keeps wall
-    # time), at most this many at once; beyond that the plant loses the time
-    "catch_up_cycles": 5,
+    # a loop that wakes late runs the cycles it owes, at most this many at
+    # once; beyond that the plant loses the time (as simhw's wall pacer does).
+    # 1: never catch up. Owed cycles run with the last speedL, blind: on the
+    # loaded 2-core host a policy segment's tool ran 5 cycles (10 ms) at
+    # 29 mm/s into WP-S1 between two states the controller saw, F_N 9.7 ->
+    # 18 N and F_T over the 9 N limit (docs/hardware.md); a real arm's plant
+    # is never late, only the emulator's loop is
+    "catch_up_cycles": 1,
     "robot": _ROBOT,
     "cell": copy.deepcopy(_SIMHW),
 }
