@@ -323,6 +323,14 @@ def main(argv: list[str]) -> int:
     bad = [o for o in args.set if not o.startswith("controller.") or "=" not in o]
     if bad:
         parser.error(f"--set {bad[0]}: expected controller.KEY=VALUE")
+    # the backend is which arms run, not a setting to pass on: "ur" is the
+    # ur backend beside the simhw one in this run (the issue's command)
+    backends = [o.split("=", 1)[1].strip().strip('"') for o in args.set if o.split("=", 1)[0].strip() == "controller.backend"]
+    if backends:
+        if backends[-1] not in ("simhw", "ur"):
+            parser.error(f"--set controller.backend={backends[-1]!r}: expected \"simhw\" or \"ur\"")
+        args.arms = "both" if backends[-1] == "ur" else "simhw"
+        args.set = [o for o in args.set if o.split("=", 1)[0].strip() != "controller.backend"]
     conditions = [c for c in args.conditions.split(",") if c]
     unknown = [c for c in conditions if c not in ("quiet", "hogs", "flood")]
     if unknown:
@@ -356,9 +364,34 @@ def main(argv: list[str]) -> int:
     if args.json:
         print(json.dumps(results[0] if len(results) == 1 else {r["arms"]: r for r in results}))
         return 0
+    if len(results) == 2:
+        side_by_side(results)
+        return 0
     for r in results:
         report(r)
     return 0
+
+
+def side_by_side(results: list[dict]) -> None:
+    """simhw and ur backends at the same period, one row per figure."""
+    a, b = results
+    print(f"controller loop at {1 / a['period_s']:.0f} Hz, {a['seconds']:.0f} s each (demonstration on WP-T1, "
+          f"wall clock{', SCHED_FIFO %d' % a['fifo_priority'] if a['fifo_priority'] else ''})")
+    print(f"  {'':26s} {a['arms'] + ' backend':>16s} {b['arms'] + ' backend':>16s} {'ratio':>7s}")
+
+    def row(name: str, get, unit: str = "us") -> None:
+        va, vb = get(a), get(b)
+        ratio = f"{vb / va:7.2f}" if va else "      -"
+        print(f"  {name:26s} {va:13.0f} {unit} {vb:13.0f} {unit} {ratio}")
+    for part in ("p50", "p99", "max"):
+        row(f"compute {part}", lambda r, p=part: r["compute_us"][p])
+    for key, name in (("cpu_us", "CPU of it"), ("write_us", "write")):
+        for part in ("p50", "p99"):
+            row(f"{name} {part}", lambda r, k=key, p=part: r[k][p])
+    print(f"  {'misses':26s} {a['miss_rate'] * 100:14.2f} % {b['miss_rate'] * 100:14.2f} %")
+    print(f"  {'empty loop misses':26s} {a['empty_miss_rate'] * 100:14.2f} % {b['empty_miss_rate'] * 100:14.2f} %")
+    print(f"  {'miss ratio (goal <= 1.5)':26s} {a['miss_ratio']:16.2f} {b['miss_ratio']:16.2f}")
+    print(f"  {'cycles':26s} {a['cycles']:16d} {b['cycles']:16d}")
 
 
 def report(r: dict) -> None:

@@ -9,6 +9,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 BIN = Path(sys.executable).with_name("decompgrind")
 
 
@@ -43,3 +45,22 @@ def test_bench_controller_says_which_controller_setting_it_refused():
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode != 0
     assert "gil_switch_interval_s" in proc.stderr, proc.stderr[-2000:]
+
+
+def test_bench_controller_refuses_an_unknown_backend_naming_it():
+    proc = subprocess.run([str(BIN), "bench", "controller", "--set", 'controller.backend="kuka"'],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "controller.backend='kuka'" in proc.stderr, proc.stderr[-2000:]
+
+
+@pytest.mark.slow
+def test_rtde_bench_controller_backend_ur_runs_both_backends_at_500_hz_side_by_side():
+    proc = subprocess.run([str(BIN), "bench", "controller", "--json", "--seconds", "2",
+                           "--set", 'controller.backend="ur"'], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert sorted(out) == ["simhw", "ur"]
+    for arms, r in out.items():
+        assert r["arms"] == arms and r["period_s"] == 0.002, r
+        assert r["cycles"] > 0 and 0 < r["compute_us"]["p50"] <= r["compute_us"]["p99"], r
+    assert 'controller.backend="ur"' in out["ur"]["controller_overrides"]      # from ursim's settings
