@@ -247,6 +247,9 @@ class SimRobot:
         self.calls.append("disconnect")
 
     # RTDEReceiveInterface
+    def getTimestamp(self):
+        return self.clock.now
+
     def getActualTCPPose(self):
         return self.pose.tolist()
 

@@ -194,8 +194,12 @@ def test_rtde_protective_stop_mid_segment_is_an_event_and_brakes_both_arms(urcel
     assert result["reason"] == "fault" and not result["ok"], result
     cell.tap.settle()
     events = list(cell.tap.events)
-    stop = next(e for e in events if e["kind"] == "protective_stop")
-    assert "follower" in stop["detail"] and "safety mode 3" in stop["detail"], stop
+    stops = [e for e in events if e["kind"] == "protective_stop"]
+    stop = stops[0]
+    assert stop["detail"].startswith("follower"), stop
+    # the script's stop and the safety mode come on two RTDE streams: when the
+    # stop is seen first (a refused speedL), the safety mode follows in a second event
+    assert any(e["detail"].startswith("follower") and "safety mode 3" in e["detail"] for e in stops), stops
     kinds = [e["kind"] for e in events]
     assert kinds.index("protective_stop") < kinds.index("segment_ended")
     with cell.tap.lock:

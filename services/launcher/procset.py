@@ -138,8 +138,11 @@ class ProcessSet:
                 with self._lock:
                     self.children[name] = child
                     self._spawn(child)
-                if name == "router":
-                    self.wait_ready(["router"], timeout)
+                # the others connect to these as they start: the router, and
+                # the simulated robots the ur backend's connect() needs (as
+                # real arms are powered before the controller starts)
+                if name in ("router", "ursim"):
+                    self.wait_ready([name], timeout)
             self.wait_ready(self.services, timeout)
         except BaseException:
             self.stop()

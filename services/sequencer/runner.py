@@ -24,8 +24,9 @@ CELL_SERVICES = ["simhw", "controller", "lcfa", "gcsp", "vision", "sequencer"]
 CALIBRATION_FILE = Path(__file__).with_name("calibration.toml")
 
 
-def calibration_overrides(path: Path = CALIBRATION_FILE) -> list[str]:
-    """The fitted simulator constants as --set overrides (docs/calibration.md)."""
+def calibration_overrides(path: Path = CALIBRATION_FILE, section: str = "simhw") -> list[str]:
+    """The fitted simulator constants as --set overrides (docs/calibration.md),
+    for simhw or, with ``section="ursim.cell"``, for the plant behind ursim."""
     with open(path, "rb") as fh:
         data = tomllib.load(fh)
     out = []
@@ -37,7 +38,22 @@ def calibration_overrides(path: Path = CALIBRATION_FILE) -> list[str]:
             else:
                 out.append(f"{prefix}{key}={value!r}")
     walk("", data)
+    if section != "simhw":
+        out = [section + o[len("simhw"):] if o.startswith("simhw.") else o for o in out]
     return out
+
+
+def ur_arms(services: list[str], overrides: list[str], config_file: str | None,
+            calibrated: bool = True) -> tuple[list[str], list[str]]:
+    """The same cell with the controller on the ur backend (the real ur_rtde)
+    against two simulated URs: ursim in simhw's place, the calibrated plant
+    behind it, and the settings ursim's own settings imply (its addresses,
+    the 500 Hz period, the 20 Hz policy) before the caller's overrides."""
+    from decompgrind.services.ursim.settings import controller_overrides
+    from decompgrind.shared import settings
+    arms = controller_overrides(settings.load("ursim", config_file, overrides)["ursim"])
+    return (["ursim" if s == "simhw" else s for s in services],
+            (calibration_overrides(section="ursim.cell") if calibrated else []) + arms + list(overrides))
 
 
 class RunFailed(RuntimeError):
@@ -82,16 +98,26 @@ class CellSession:
     def __init__(self, *, clock: str = "lockstep", cell: str = "cell0", overrides: list[str] | None = None,
                  config_file: str | None = None, record: bool = False, log_dir: str | Path | None = None,
                  endpoint: str | None = None, start_timeout_s: float = 180.0, services: list[str] | None = None,
-                 calibrated: bool = True):
+                 calibrated: bool = True, arms: str = "simhw"):
+        """``arms="ur"``: the controller on the ur backend against ursim
+        (wall clock only, as real arms; docs/hardware.md step 0)."""
+        if arms not in ("simhw", "ur"):
+            raise ValueError(f"arms must be 'simhw' or 'ur', got {arms!r}")
+        if arms == "ur" and clock != "wall":
+            raise ValueError("arms='ur' runs on the wall clock only (the RTDE robots have no lockstep)")
         self.cell, self.clock = cell, clock
+        services = list(services or CELL_SERVICES)
+        overrides = list(overrides or [])
+        if arms == "ur":
+            services, overrides = ur_arms(services, overrides, config_file, calibrated)
         # the calibrated simulator first, so that the caller's overrides win
-        self.overrides = (calibration_overrides() if calibrated else []) + list(overrides or [])
+        self.overrides = (calibration_overrides() if calibrated and arms == "simhw" else []) + overrides
         self.config_file = config_file
         self.record = record
         self.log_dir = log_dir
         self.endpoint = endpoint        # join a running set instead of starting one
         self.start_timeout_s = start_timeout_s
-        self.services = list(services or CELL_SERVICES) + (["recorder"] if record else [])
+        self.services = services + (["recorder"] if record else [])
         self.procset: ProcessSet | None = None
         self.session = None
         self.force = ForceTrace()

@@ -99,7 +99,7 @@ class UrBackend(ArmBackend):
         self._interfaces = interfaces
         self.arms: list[_Arm] = []
         self.events: list[tuple[str, str]] = []
-        self.t0: float | None = None      # the loop time of the first read: cell time 0
+        self.t0: float | None = None      # the follower's RTDE timestamp at the first read: cell time 0
         self.seq = 0
         self._period_start = None
         self.cycles = self.misses = 0
@@ -163,14 +163,20 @@ class UrBackend(ArmBackend):
 
     # -- the cycle
     def read(self, t: float) -> ArmPair:
-        """Both robots' states, stamped with the loop time ``t`` since the first read."""
+        """Both robots' states, stamped with the follower robot's own clock
+        (RTDE ``timestamp``) since the first read: cell time is the time the
+        arms moved in. On real arms that is the wall clock's pace; ursim's
+        plant loses time when its loop is starved (catch_up_cycles), and a
+        loop-time stamp then counted time in which nothing moved (a WP-S1
+        grind 8.6-10.4 s by the loop, 5.4 s on simhw)."""
         if not self.connected:
             raise BackendError("not connected")
         follower = self.arms[1]
         self._period_start = follower.c.initPeriod()
+        stamp = float(follower.r.getTimestamp())
         if self.t0 is None:
-            self.t0 = t
-        t_cell = t - self.t0
+            self.t0 = stamp
+        t_cell = stamp - self.t0
         states = []
         newly_faulted = False
         for arm in self.arms:
