@@ -144,6 +144,25 @@ def test_decimator_phase_picks_other_ticks():
 
 # --- reading recordings ------------------------------------------------------
 
+def test_decimator_keeps_the_policy_rate_when_the_stream_skips_seqs():
+    """The ur backend's seq is the robot's cycle: a late loop reads every
+    second or third one. The policy still steps once per 25 cycles of robot
+    time, at the first state past each multiple, averaging what it read."""
+    dec = Decimator(25)
+    rng = np.random.default_rng(1)
+    seqs, s = [], 0
+    while s < 1000:
+        seqs.append(s)
+        s += int(rng.integers(1, 4))            # 1 to 3 robot cycles per loop cycle
+    steps = [p for p in (dec.push(q, np.full(6, float(q))) for q in seqs) if p is not None]
+    assert [p.seq // 25 for p in steps] == list(range(len(steps))) and len(steps) == seqs[-1] // 25 + 1
+    assert all(p.seq - p.seq % 25 <= p.seq < p.seq - p.seq % 25 + 3 for p in steps)
+    assert dec.breaks == 0 and not any(p.fresh for p in steps[1:])
+    # a consecutive stream steps exactly on the multiples, as before
+    dec = Decimator(25)
+    assert [p.seq for p in (dec.push(q, np.zeros(6)) for q in range(101)) if p is not None] == [0, 25, 50, 75, 100]
+
+
 def test_read_recording_splits_episodes_and_skips_non_demonstrations(tmp_path):
     demo = demonstration(1, 0.5, duration_s=1.0)
     eps = [{**demo, "id": "a"}, {**demo, "id": "b", "method": "policy"}, {**demo, "id": "c"}]

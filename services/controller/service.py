@@ -80,6 +80,7 @@ class Controller:
         self.pub_event = node.publisher("ctl/event")
         self.stats = Stats(node.publisher("ctl/stats"), self.period)
         self.pub_arm_states = None
+        self._published_seq: int | None = None
         if backend.capabilities.publishes_state:
             self.pub_arm_states = (node.publisher("hw/leader/state"), node.publisher("hw/follower/state"))
         self.write_s = 0.0
@@ -154,8 +155,12 @@ class Controller:
     def publish(self, out: TickOutput, arms: ArmPair | None) -> None:
         if out.new_arms and self.pub_arm_states is not None and arms is not None:
             leader, follower = arms.to_msgs()
-            self.pub_arm_states[0].put(leader)
-            self.pub_arm_states[1].put(follower)
+            # seq is the robot's cycle (ur backend): a package the loop read
+            # twice is one state, published once (lcfa would count a duplicate)
+            if follower["seq"] != self._published_seq:
+                self._published_seq = follower["seq"]
+                self.pub_arm_states[0].put(leader)
+                self.pub_arm_states[1].put(follower)
         for msg in out.events:
             self.pub_event.put(msg)
         for kind, detail in self.backend.take_events():

@@ -5,7 +5,13 @@ states through a :class:`Decimator`, so the model sees at serving time exactly
 the preprocessing it was trained on:
 
 - a policy step happens at every state with ``seq % decimation == phase``
-  (phase 0 in service: the tick the controller waits for in lockstep);
+  (phase 0 in service: the tick the controller waits for in lockstep), or,
+  where the stream skips that seq, at the first state past it: on the ur
+  backend ``seq`` is the robot's cycle (its RTDE clock), and a controller
+  that is late reads every second or third one, so the policy keeps its
+  20 Hz of robot time instead of slowing with the loop. A stream of
+  consecutive seqs (lockstep, simhw, every recording) steps exactly where
+  the modulo rule does;
 - its input is the mean of the states received since the previous step
   (a box filter over one policy period: the 20 Hz samples are not aliased
   by sensor noise at 1 kHz), the step's own state included;
@@ -66,10 +72,15 @@ class Decimator:
         if last is not None and (seq <= last or seq - last > self.decimation):
             self.reset()
             self.breaks += 1
+            last = None
         self.last_seq = seq
         self._sum += z
         self._count += 1
-        if seq % self.decimation != self.phase:
+        if last is None:        # a stream's first state steps only on the phase itself
+            due = seq % self.decimation == self.phase
+        else:                   # later: the phase, or the first state past a skipped one
+            due = (seq - self.phase) // self.decimation != (last - self.phase) // self.decimation
+        if not due:
             return None
         out = PolicyInput(seq, self._sum / self._count, self._fresh)
         self._sum[:] = 0.0

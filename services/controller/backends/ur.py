@@ -100,7 +100,7 @@ class UrBackend(ArmBackend):
         self.arms: list[_Arm] = []
         self.events: list[tuple[str, str]] = []
         self.t0: float | None = None      # the follower's RTDE timestamp at the first read: cell time 0
-        self.seq = 0
+        self.reads = 0        # loop cycles that read the robots (ArmPair.arrival)
         self._period_start = None
         self.cycles = self.misses = 0
         self.connected = False
@@ -177,6 +177,11 @@ class UrBackend(ArmBackend):
         if self.t0 is None:
             self.t0 = stamp
         t_cell = stamp - self.t0
+        # seq is the robot's cycle, not the loop's: a late loop skips cycles,
+        # and lcfa's 20 Hz (every `decimation` seqs) stays 20 Hz of robot
+        # time (a starved loop at 204 cycles/s ran the policy at 8 Hz: F_N
+        # 2.3 N instead of 6.9 N on WP-S1)
+        seq = round(t_cell / self.period)
         states = []
         newly_faulted = False
         for arm in self.arms:
@@ -203,11 +208,11 @@ class UrBackend(ArmBackend):
             elif not stopped and arm.faulted:
                 arm.faulted = False
                 self.events.append(("protective_stop", f"{arm.name}: cleared, safety mode {mode}"))
-            states.append(arm.state(t_cell, self.seq, float(self.ur["force_sign"])))
+            states.append(arm.state(t_cell, seq, float(self.ur["force_sign"])))
         if newly_faulted:
             self.stop()
-        self.seq += 1
-        return ArmPair.from_msgs(states[0], states[1], arrival=self.seq, received=t)
+        self.reads += 1
+        return ArmPair.from_msgs(states[0], states[1], arrival=self.reads, received=t)
 
     def _lost(self, arm: _Arm, exc: Exception | None) -> None:
         why = "RTDE connection lost" + (f" ({exc})" if exc is not None else "")
