@@ -8,7 +8,7 @@ is the in-process engine.
 
 By default a single plane 3 mm into WP-S1's cylinder (reached after about
 3 s, so the surface-reached ending would have stopped it there); the issue's
-own command, the whole WP-E1 loop, is slow (4.5 min wall at load ~15: six
+own command, the whole WP-E1 loop, is slow (1.5-4.5 min wall on the shared machine: six
 segments, the last two reach their plane at 3.6 and 3.2 s)."""
 from __future__ import annotations
 
