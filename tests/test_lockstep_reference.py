@@ -14,7 +14,10 @@ so in the commit message:
 The policy is a small LSTM with seeded random weights and a residual skip
 (tests/test_lcfa_service.py's ``small_checkpoint``): deterministic on CPU
 and cheap, and enough to reach the surface on WP-S1 (a trained policy would
-cost minutes of demonstrations and training for the same check).
+cost minutes of demonstrations and training for the same check). It presses
+through the force channel alone (F_l = 8.3 N at x_l = x_f), so the
+controller's reference bound holds its force lead in every cycle: 49.6 s of
+cell time to WP-S1's plane (12.8 s unbounded; docs/lcfa.md).
 """
 from __future__ import annotations
 
