@@ -28,13 +28,19 @@ def test_plan_runs_csp_hyb_once_without_demonstrations():
     assert ("demonstrator", "csp-hyb", "WP-E1", 0) not in todo
     assert ("demonstrator", "proposed", "WP-E1", 1) in todo
     assert len(todo) == 2 * 2 + 2 + 2 * 2
+    # one given policy for every condition: Proposed's demonstrator row is its none row too
+    fixed = robustness.plan(["none", "demonstrator"], ["csp-hyb", "proposed"], ["WP-E1"], [0], fixed_policy=True)
+    assert fixed == [("none", "csp-hyb", "WP-E1", 0), ("none", "proposed", "WP-E1", 0)]
 
 
 def test_table_from_stored_runs():
     run = {"condition": "none", "method": "csp-hyb", "workpiece": "WP-E1", "seed": 0, "ok": True,
-           "end": "converged", "final_error": 0.2, "execution_time_s": 250.0, "in_limit_segment_ratio": 1.0}
+           "end": "converged", "final_error": 0.2, "execution_time_s": 250.0, "in_limit_segment_ratio": 1.0,
+           "contact_ratio": 0.62}
     text = robustness.table([run], ["none", "demonstrator"], ["csp-hyb", "proposed"], ["WP-E1", "WP-E2"])
     rows = text.splitlines()
-    assert "| none | csp-hyb | 0.200 (250.0 s; 100 %) | not run |" in rows
+    assert "| none | csp-hyb | 0.200 (250.0 s; 100 %; contact 62 %) | not run |" in rows
     assert any(r.startswith("| demonstrator | csp-hyb (= none") and "0.200" in r for r in rows)
     assert "| none | proposed | not run | not run |" in rows
+    fixed = robustness.table([run], ["demonstrator"], ["proposed"], ["WP-E1"], fixed_policy=True)
+    assert "| demonstrator | proposed (= none: the policy's demonstrator in every row) | not run |" in fixed

@@ -16,12 +16,17 @@ Each condition switches them on or off with simhw/vision settings:
 
 For Proposed the demonstrator on/off picks the policy: one trained on
 demonstrations collected with the demonstrator of that condition (the
-experiment's recipe, services/sequencer/assets.py, under --models). For
-CSP-Hyb the demonstrator does not matter, so its ``demonstrator`` row is its
-``none`` row and is not run twice.
+experiment's recipe, services/sequencer/assets.py, under --models). With
+``--model`` one given WP-T policy (RQ1's: trained on the default cell, the
+demonstrator on) serves every condition instead: then the demonstrator is on
+in every Proposed row, through the policy, and Proposed's ``demonstrator``
+row is not run either. For CSP-Hyb the demonstrator does not matter, so its
+``demonstrator`` row is its ``none`` row and is not run twice. CSP-Hyb grinds
+each plane for the mean demonstrated time per plane of the WP-T
+demonstrations (as in RQ1: Assets.hybrid_duration), those next to the policy.
 
 Every run is kept as JSON under <out>/runs/ and reused; the table
-<out>/robustness.md (shape error reached, execution time, in-limit, per
+<out>/robustness.md (shape error reached, execution time, in-limit, contact ratio, per
 condition, method and workpiece; mean +- std over the seeds that ran) is
 rebuilt from whatever is stored, naming the cells not run.
 """
@@ -39,6 +44,7 @@ import numpy as np
 from decompgrind.shared.settings import REPO_ROOT
 
 from .assets import WP_E, AssetError, Assets
+from .experiment import EXPERIMENT_TRAINING
 from .report import json_ready
 from .runner import CellSession, RunFailed, lcfa_model_override
 
@@ -58,20 +64,21 @@ CONDITIONS: dict[str, tuple[list[str], bool]] = {
     "all": ([], True),
 }
 METHODS = ("csp-hyb", "proposed")
-# the experiment's training recipe (experiment.py EXPERIMENT_TRAINING)
-TRAINING = ["--epochs", "40", "--phases", "2", "--patience", "10"]
 
 
-def demonstrator_matters(method: str) -> bool:
-    return method == "proposed"
+def demonstrator_matters(method: str, fixed_policy: bool = False) -> bool:
+    """Whether the demonstrator on/off changes this method's runs: only
+    Proposed's, through the policy, and not when one policy serves all."""
+    return method == "proposed" and not fixed_policy
 
 
-def plan(conditions, methods, workpieces, seeds) -> list[tuple[str, str, str, int]]:
-    """(condition, method, workpiece, seed) to run; CSP-Hyb's demonstrator row is its none row."""
+def plan(conditions, methods, workpieces, seeds, fixed_policy: bool = False) -> list[tuple[str, str, str, int]]:
+    """(condition, method, workpiece, seed) to run; a method's demonstrator
+    row is its none row where the demonstrator does not reach it."""
     out = []
     for c in conditions:
         for m in methods:
-            if c == "demonstrator" and not demonstrator_matters(m):
+            if c == "demonstrator" and not demonstrator_matters(m, fixed_policy):
                 continue
             out += [(c, m, w, s) for w in workpieces for s in seeds]
     return out
@@ -79,30 +86,50 @@ def plan(conditions, methods, workpieces, seeds) -> list[tuple[str, str, str, in
 
 class Study:
     def __init__(self, out: Path, models: Path, clock: str = "lockstep", log_dir: Path | None = None,
-                 say=print, engine: str = "bus"):
+                 say=print, engine: str = "bus", model: Path | None = None):
         self.out, self.models, self.clock, self.log_dir, self.say = Path(out), Path(models), clock, log_dir, say
         self.engine = engine            # bus: a process set over Zenoh; inprocess: services/engine
+        self.model = Path(model).resolve() if model else None   # one policy for every condition
 
     def run_file(self, cond: str, method: str, wp: str, seed: int) -> Path:
         return self.out / "runs" / f"{cond}__{method}__{wp}__s{seed}.json"
 
     def policy(self, demonstrator_on: bool) -> Path:
-        """The WP-T policy trained on demonstrations of this demonstrator."""
+        """The WP-T policy trained on demonstrations of this demonstrator
+        (the given one with --model)."""
+        if self.model is not None:
+            return self.model
+        return self.assets(demonstrator_on).model("wp-t")
+
+    def assets(self, demonstrator_on: bool) -> Assets:
+        if self.model is not None:      # the demonstrations beside the given policy
+            return Assets(self.model.parent, clock=self.clock, log=self.say, engine=self.engine)
         sub = "demonstrator-on" if demonstrator_on else "demonstrator-off"
-        assets = Assets(self.models / sub, clock=self.clock, train_args=TRAINING, log=self.say,
-                        overrides=[] if demonstrator_on else list(DEMONSTRATOR_OFF), log_dir=self.log_dir,
-                        engine=self.engine)
-        return assets.model("wp-t")
+        return Assets(self.models / sub, clock=self.clock, train_args=EXPERIMENT_TRAINING, log=self.say,
+                      overrides=[] if demonstrator_on else list(DEMONSTRATOR_OFF), log_dir=self.log_dir,
+                      engine=self.engine)
+
+    def options(self, method: str) -> dict:
+        """CSP-Hyb's duration per plane, as in RQ1 (experiment.py options)."""
+        if method != "csp-hyb":
+            return {}
+        return {"hybrid_duration_s": self.assets(True).hybrid_duration()}
 
     def execute(self, todo: list[tuple[str, str, str, int]]) -> None:
         pending = [t for t in todo if not self.run_file(*t).exists()]
-        # one process set per (condition, policy); episodes one at a time
+        fixed = self.model is not None
+        if fixed and any(m == "proposed" for _c, m, _w, _s in pending):
+            from decompgrind.services.lcfa.evaluate import refuse_failed
+            refused = refuse_failed(self.model)
+            if refused:
+                raise AssetError(refused)
+        # one cell per (condition, policy); episodes one at a time
         groups: dict[tuple[str, bool], list] = {}
         for c, m, w, s in pending:
-            groups.setdefault((c, CONDITIONS[c][1] if demonstrator_matters(m) else False), []).append((m, w, s))
+            groups.setdefault((c, CONDITIONS[c][1] if demonstrator_matters(m, fixed) else False), []).append((m, w, s))
         total, done = len(pending), 0
         for (cond, demo_on), items in groups.items():
-            policy = self.policy(demo_on) if any(demonstrator_matters(m) for m, _, _ in items) else None
+            policy = self.policy(demo_on) if any(m == "proposed" for m, _, _ in items) else None
             overrides = CONDITIONS[cond][0] + lcfa_model_override(policy)
             self.say(f"[robustness] {cond}: {len(items)} runs, settings {' '.join(CONDITIONS[cond][0]) or '(defaults)'}"
                      + (f", LCFA {policy}" if policy else ""))
@@ -114,7 +141,7 @@ class Study:
                     label = f"[robustness {done}/{total}] {cond} {m} {w} seed {s}"
                     self.say(f"{label} ...")
                     try:
-                        res = cell.run(w, m, s, "loop", model=str(policy) if m == "proposed" else None)
+                        res = cell.run(w, m, s, "loop", self.options(m), model=str(policy) if m == "proposed" else None)
                     except RunFailed as exc:
                         res = {"workpiece": w, "method": m, "seed": s, "ok": False, "end": f"run failed: {exc}",
                                "execution_time_s": math.nan, "segments": [], "in_limit_segment_ratio": 0.0,
@@ -161,24 +188,26 @@ def cell_text(runs: list[dict]) -> str:
     err = [r.get("final_error", math.nan) for r in runs]
     t = [r["execution_time_s"] for r in runs]
     lim = [100 * r["in_limit_segment_ratio"] for r in runs]
+    contact = [100 * r.get("contact_ratio", math.nan) for r in runs]
 
     def ms(v, d):
         v = np.asarray(v, dtype=float)
         return f"{v.mean():.{d}f}" + (f" +- {v.std():.{d}f}" if len(v) > 1 else "")
     failed = [r["end"] for r in runs if not r.get("ok", False)]
-    text = f"{ms(err, 3)} ({ms(t, 1)} s; {ms(lim, 0)} %)"
+    text = f"{ms(err, 3)} ({ms(t, 1)} s; {ms(lim, 0)} %; contact {ms(contact, 0)} %)"
     return text + (f" [{len(failed)} of {len(runs)}: {failed[0]}]" if failed else "") + (f" n={len(runs)}" if len(runs) > 1 else "")
 
 
-def table(runs: list[dict], conditions, methods, workpieces) -> str:
+def table(runs: list[dict], conditions, methods, workpieces, fixed_policy: bool = False) -> str:
     lines = ["| condition | method | " + " | ".join(workpieces) + " |",
              "|---|---|" + "---|" * len(workpieces)]
     for c in conditions:
         for m in methods:
-            src = "none" if c == "demonstrator" and not demonstrator_matters(m) else c
+            src = "none" if c == "demonstrator" and not demonstrator_matters(m, fixed_policy) else c
             cells = [cell_text([r for r in runs if r["condition"] == src and r["method"] == m and r["workpiece"] == w])
                      for w in workpieces]
-            note = " (= none: no demonstrations)" if src != c else ""
+            note = (" (= none: the policy's demonstrator in every row)" if src != c and m == "proposed"
+                    else " (= none: no demonstrations)" if src != c else "")
             lines.append(f"| {c} | {m}{note} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -193,6 +222,8 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--out", default=str(REPO_ROOT / "results" / "robustness"))
     parser.add_argument("--models", default=str(REPO_ROOT / "models" / "robustness"),
                         help="the two WP-T policies (demonstrator on / off) and their demonstrations")
+    parser.add_argument("--model", help="one WP-T policy for Proposed in every condition (RQ1's; its WP-T "
+                        "demonstrations beside it in demos/ give CSP-Hyb's duration); not trained here")
     parser.add_argument("--log-dir", help="service logs")
     parser.add_argument("--tables-only", action="store_true", help="rebuild the table from the stored runs")
     from decompgrind.services.engine.engine import add_engine_arg, check_engine_args
@@ -214,15 +245,17 @@ def main(argv: list[str]) -> int:
     except ValueError:
         parser.error(f"--seeds {args.seeds!r}: comma-separated integers expected")
     say = lambda text: print(text, file=sys.stderr, flush=True)
+    if args.model and not Path(args.model).is_file():
+        parser.error(f"--model {args.model!r}: no such checkpoint")
     study = Study(Path(args.out), Path(args.models), log_dir=Path(args.log_dir) if args.log_dir else None, say=say,
-                  engine=args.engine)
+                  engine=args.engine, model=Path(args.model) if args.model else None)
     if not args.tables_only:
         try:
-            study.execute(plan(conds, meths, wps, seeds))
+            study.execute(plan(conds, meths, wps, seeds, fixed_policy=study.model is not None))
         except AssetError as exc:
             print(f"decompgrind experiment robustness: {exc}", file=sys.stderr)
             return 2
-    text = table(study.runs(), list(CONDITIONS), list(METHODS), list(WP_E))
+    text = table(study.runs(), list(CONDITIONS), list(METHODS), list(WP_E), fixed_policy=study.model is not None)
     study.out.mkdir(parents=True, exist_ok=True)
     (study.out / "robustness.md").write_text(text)
     print(text)
