@@ -10,12 +10,12 @@ discrepancy to the true surface. ``--compare`` also times the other order
 
 ``registration`` (unless ``--no-registration``): the same tour with the
 poses a real cell reports (simhw ``sensor.pose_errors``: the arm's
-repeatability, a hand-eye offset, per-view jitter), on the uncut part and on
-its target shape (every target face cut, the least of the initial surface
-left to register to): the fused cloud's Chamfer to the true surface with
-exact poses, with the errors and no registration, and with the errors
-registered (services/vision/fusion.py), and how many views' registrations
-were accepted.
+repeatability, a hand-eye offset, per-view jitter), on the uncut part, the
+part cut to 0.4 mm above its target, and its target shape (every target
+face cut, the least of the initial surface left to register to), observed
+in that order as in one episode: the fused cloud's Chamfer to the true
+surface with exact poses, with the errors unregistered, and registered
+three ways (registration_figures), and how many views were accepted.
 """
 from __future__ import annotations
 
@@ -45,41 +45,66 @@ def views_with_clutter(wp, seed: int):
     return out
 
 
+STATES = {"initial": None, "partly cut": 0.4, "cut": 0.0}   # target planes offset outwards by (mm); None: uncut
+
+
 def registration_figures(log=print, seeds=(0, 1, 2)) -> dict:
-    """Chamfer (mm^2) to the true surface: exact poses / pose errors / pose
-    errors registered, per workpiece and state, mean over cell seeds (each
-    seed a different hand-eye offset)."""
+    """Chamfer (mm^2) of the fused cloud to the true surface, per workpiece
+    and state, mean over cell seeds (each a different hand-eye offset). One
+    episode's observations in a row: the uncut part, the part with every
+    target plane cut to 0.4 mm above the target, the target shape. Each
+    fused with exact poses, with the pose errors unregistered, registered
+    against the initial surface alone (``initial only``: what the first
+    version did), registered with the sensor-pose correction that the
+    episode's earlier observations learnt (``registered``: the default), and
+    the same against the previous observation's fused cloud
+    (``previous model``, ``registration.reference = "previous"``)."""
+    import dataclasses
     from decompgrind.services.simhw.settings import DEFAULTS as SIM
     from decompgrind.services.vision import fusion, settings
     from decompgrind.services.vision.sources import RenderSource, capture_tour
     from decompgrind.shared import shape, workpiece
-    out = {}
+    out: dict = {}
     reg_cfg = fusion.RegistrationConfig.from_settings(settings.DEFAULTS["registration"])
     for name in WORKPIECES:
         wp = workpiece.load(name)
         cfg = fusion.FusionConfig.from_settings(settings.DEFAULTS, wp.bounds())
-        ref = fusion.Reference.of_workpiece(wp)
-        for state in ("initial", "target"):
-            cuts = [] if state == "initial" else [(tuple(p[:3]), float(p[3])) for p in wp.target_planes]
-            truth = wp.initial_surface(0.5) if state == "initial" else wp.target_surface(0.5)
-            rows = {"exact": [], "errors": [], "registered": [], "accepted": [], "compute_s": []}
-            for seed in seeds:
-                sensor_cfg = {**SIM["sensor"], "pose_errors": {**SIM["sensor"]["pose_errors"], "cell_seed": seed}}
+        initial = fusion.Reference.of_workpiece(wp)
+        keys = ("exact", "errors", "initial_only", "registered", "previous_model")
+        rows = {st: {k: [] for k in keys + ("accepted", "accepted_previous", "compute_s")} for st in STATES}
+        for seed in seeds:
+            sensor_cfg = {**SIM["sensor"], "pose_errors": {**SIM["sensor"]["pose_errors"], "cell_seed": seed}}
+            carried = {"registered": fusion.SensorCorrection(), "previous_model": fusion.SensorCorrection()}
+            previous = initial
+            for state, offset in STATES.items():
+                planes = np.asarray(wp.target_planes, dtype=float).copy()
+                cuts = [] if offset is None else [(tuple(p[:3]), float(p[3]) + offset) for p in planes]
+                truth = (wp.initial_surface(0.5) if offset is None else
+                         dataclasses.replace(wp, target_planes=planes + [0, 0, 0, offset]).target_surface(0.5))
                 exact = capture_tour(RenderSource(wp, cuts, seed=seed, sensor_cfg=sensor_cfg))
                 noisy = capture_tour(RenderSource(wp, cuts, seed=seed, sensor_cfg=sensor_cfg, pose_errors=True))
-                rows["exact"].append(shape.chamfer(fusion.fuse(exact, cfg).points, truth))
-                rows["errors"].append(shape.chamfer(fusion.fuse(noisy, cfg).points, truth))
-                f = fusion.fuse(noisy, cfg, ref, reg_cfg)
-                rows["registered"].append(shape.chamfer(f.points, truth))
-                rows["accepted"].append(sum(r["accepted"] for r in f.registration))
-                rows["compute_s"].append(f.compute_s)
-            fig = {k: float(np.mean(v)) for k, v in rows.items()}
-            fig.update({f"{k}_all": [float(x) for x in v] for k, v in rows.items() if k != "compute_s"})
+                r = rows[state]
+                r["exact"].append(shape.chamfer(fusion.fuse(exact, cfg).points, truth))
+                r["errors"].append(shape.chamfer(fusion.fuse(noisy, cfg).points, truth))
+                r["initial_only"].append(shape.chamfer(fusion.fuse(noisy, cfg, initial, reg_cfg).points, truth))
+                f = fusion.fuse(noisy, cfg, initial, reg_cfg, carried["registered"])
+                r["registered"].append(shape.chamfer(f.points, truth))
+                r["accepted"].append(sum(x["accepted"] for x in f.registration))
+                r["compute_s"].append(f.compute_s)
+                carried["registered"] = f.correction
+                g = fusion.fuse(noisy, cfg, previous, reg_cfg, carried["previous_model"])
+                r["previous_model"].append(shape.chamfer(g.points, truth))
+                r["accepted_previous"].append(sum(x["accepted"] for x in g.registration))
+                carried["previous_model"] = g.correction
+                previous = fusion.Reference.of_cloud(g.points, cfg.base_x_mm, cfg.voxel_mm)
+        for state, r in rows.items():
+            fig = {k: float(np.mean(v)) for k, v in r.items()}
+            fig.update({f"{k}_all": [float(x) for x in v] for k, v in r.items() if k != "compute_s"})
             fig["views"] = len(exact)
             out[f"{name}/{state}"] = fig
-            log(f"  registration {name} {state:7s}: Chamfer exact poses {fig['exact']:.4f}, pose errors "
-                f"{fig['errors']:.4f}, registered {fig['registered']:.4f} mm^2; {fig['accepted']:.1f}/{len(exact)} "
-                f"views accepted; fusion {fig['compute_s']:.2f} s")
+            log(f"  registration {name} {state:10s}: Chamfer exact poses {fig['exact']:.4f}, pose errors "
+                f"{fig['errors']:.4f}, initial only {fig['initial_only']:.4f}, registered {fig['registered']:.4f}, "
+                f"previous model {fig['previous_model']:.4f} mm^2; {fig['accepted']:.1f}/{len(exact)} views accepted")
     return out
 
 

@@ -228,7 +228,8 @@ SCHEMAS: dict[str, dict[str, Any]] = {
     },
     # vision
     "ObserveRequest": {"views": OptionalField(integer(1, 64)),
-                       "workpiece": OptionalField(text(max_len=4096))},   # crop bounds: shipped name or TOML path
+                       "workpiece": OptionalField(text(max_len=4096)),    # crop bounds: shipped name or TOML path
+                       "episode": OptionalField(text(max_len=256))},      # what registration learnt is kept within one
     "ObserveReply": {"id": text(), "n": integer(0), "compute_s": num(0.0), "tour_s": num(0.0), "t": T},
     "Cloud": {"t": T, "id": text(), "points": array(3, ("<f4",)), "frame": text(), "views": integer(0)},
     # gcsp

@@ -67,3 +67,53 @@ def test_registration_off_or_without_a_model_fuses_as_reported(e3):
     assert plain.registration == []
     off = fusion.fuse(views, cfg, ref, registration(enabled=False))
     assert off.registration == [] and np.array_equal(off.points, plain.points)
+
+
+def chamfer_of(f, truth):
+    return shape.chamfer(f.points, truth)
+
+
+@pytest.fixture(scope="module")
+def e3_cell():
+    """WP-E3 observed on a cell whose reported poses carry the default
+    errors (hand-eye offset of cell 0), first uncut, then cut to its target."""
+    from decompgrind.services.simhw.settings import DEFAULTS as SIM
+    wp = workpiece.load("WP-E3")
+    cfg = fusion.FusionConfig.from_settings(DEFAULTS, wp.bounds())
+    cuts = [(tuple(p[:3]), float(p[3])) for p in wp.target_planes]
+    sensor = {**SIM["sensor"], "pose_errors": {**SIM["sensor"]["pose_errors"], "cell_seed": 0}}
+    tour = lambda c, errors: capture_tour(RenderSource(wp, c, seed=0, sensor_cfg=sensor, pose_errors=errors), 4)
+    return wp, cfg, tour([], True), tour(cuts, False), tour(cuts, True), wp.target_surface(0.5)
+
+
+def test_a_cut_part_is_registered_with_the_correction_learnt_uncut(e3_cell):
+    wp, cfg, uncut, cut_exact, cut, truth = e3_cell
+    initial = fusion.Reference.of_workpiece(wp)
+    first = fusion.fuse(uncut, cfg, initial, registration())
+    assert first.correction.views >= 2          # the uncut views matched and measured the sensor's error
+    exact = chamfer_of(fusion.fuse(cut_exact, cfg), truth)
+    unregistered = chamfer_of(fusion.fuse(cut, cfg), truth)
+    alone = fusion.fuse(cut, cfg, initial, registration())
+    carried = fusion.fuse(cut, cfg, initial, registration(), first.correction)
+    assert unregistered > exact + 0.03
+    # on its own the cut part's registration has too little model left: no better than unregistered
+    assert chamfer_of(alone, truth) > exact + 0.8 * (unregistered - exact)
+    # with the correction carried over most of the excess is gone
+    assert chamfer_of(carried, truth) < exact + 0.5 * (unregistered - exact)
+
+
+def test_a_grossly_wrong_view_of_a_cut_part_is_rejected(e3_cell):
+    wp, cfg, uncut, _cut_exact, cut, truth = e3_cell
+    initial = fusion.Reference.of_workpiece(wp)
+    learnt = fusion.fuse(uncut, cfg, initial, registration()).correction
+    worse = list(cut)
+    worse[1] = misplace(cut[1], [6.0, 3.0, 0.0], [0.0, 4.0, 0.0])
+    f = fusion.fuse(worse, cfg, initial, registration(), learnt)
+    assert not f.registration[1]["accepted"] and f.registration[1]["reason"]
+    # what the uncut views learnt is kept, not re-estimated from a rejected view
+    assert np.array_equal(f.correction.matrix, learnt.matrix)
+
+
+def test_a_bad_reference_setting_is_refused():
+    with pytest.raises(ValueError, match="vision.registration.reference"):
+        registration(reference="latest")

@@ -88,8 +88,16 @@ def test_file_source_and_bad_requests(start_service, zsession, tmp_path):
         assert shape.chamfer(pts, wp.initial_surface(0.5)) < 0.15
         again = zquery(zsession, f"{CELL}/vision/observe", {"views": 2}, timeout=60)
         assert again["views"] == 2 and again["id"] != reply["id"]
+        # within an episode the next observation starts from the pose correction the last one learnt
+        first = zquery(zsession, f"{CELL}/vision/observe", {"episode": "e1"}, timeout=60)
+        second = zquery(zsession, f"{CELL}/vision/observe", {"episode": "e1"}, timeout=60)
+        assert first["correction"]["views"] == 6 and second["correction"]["views"] == 6
+        assert second["reference"] == "initial"
+        with pytest.raises(QueryFailed, match="bad request"):
+            zquery(zsession, f"{CELL}/vision/observe", {"episode": 7}, timeout=60)
         status = zquery(zsession, f"{CELL}/vision/status")
-        assert status["observations"] == 2 and status["rejected"]["vision/observe"] == 2
+        assert status["observations"] == 4 and status["rejected"]["vision/observe"] == 3
+        assert status["correction"]["views"] == 6
     finally:
         tap.close()
 

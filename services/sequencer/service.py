@@ -158,12 +158,16 @@ class BusPorts:
         self._t = float(reply["t"])      # a reset may move the cell clock back
         self._just_reset = True
         self._workpiece = workpiece      # vision crops to it and registers the views to its model
+        # vision carries what it learns of the poses within one episode only, so that a run stays a function of its seed
+        self._episode_key = f"{workpiece}/s{int(seed)}/{getattr(self, '_episode_key_n', 0) + 1}"
+        self._episode_key_n = getattr(self, "_episode_key_n", 0) + 1
         return self._t
 
     def observe(self) -> Observation:
         req = {"views": int(self.s["observe_views"])} if self.s["observe_views"] > 0 else {}
         if getattr(self, "_workpiece", None):
             req["workpiece"] = self._workpiece
+            req["episode"] = self._episode_key
         try:
             reply = self._query("vision/observe", req, self.s["query_timeout_s"])
         except EpisodeAborted as exc:

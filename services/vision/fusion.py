@@ -93,6 +93,10 @@ class RegistrationConfig:
     max_shift_mm: float = 1.5      # largest displacement of a view point by the correction
     max_turn_deg: float = 0.5
     drop_rejected: bool = False    # leave a view whose registration was rejected out
+    max_normal_deg: float = 0.0    # > 0: a view point whose normal differs more from the model's is a cut face
+    rounds: int = 2                # segment the view against the model, ICP, again from the result
+    correction_min_views: int = 2  # accepted views needed to re-estimate the sensor pose's correction
+    reference: str = "initial"     # later observations of an episode: initial surface | previous fused cloud
 
     @classmethod
     def from_settings(cls, cfg: dict) -> "RegistrationConfig":
@@ -101,7 +105,15 @@ class RegistrationConfig:
                    max_points=int(r["max_points"]), iterations=int(r["iterations"]),
                    min_fitness=float(r["min_fitness"]), max_rmse_mm=float(r["max_rmse_mm"]),
                    max_shift_mm=float(r["max_shift_mm"]), max_turn_deg=float(r["max_turn_deg"]),
-                   drop_rejected=bool(r["drop_rejected"]))
+                   drop_rejected=bool(r["drop_rejected"]), max_normal_deg=float(r["max_normal_deg"]),
+                   rounds=int(r["rounds"]), correction_min_views=int(r["correction_min_views"]),
+                   reference=_choice(r["reference"], ("initial", "previous"), "vision.registration.reference"))
+
+
+def _choice(value, allowed: tuple[str, ...], name: str) -> str:
+    if value not in allowed:
+        raise ValueError(f"{name}: {value!r} is not one of {', '.join(allowed)}")
+    return str(value)
 
 
 class Reference:
@@ -118,32 +130,79 @@ class Reference:
         pts = wp.initial_surface(spacing_mm)
         return cls(pts[pts[:, 0] > float(wp.bounds()[0][0]) + 1e-6])
 
+    @classmethod
+    def of_cloud(cls, points: np.ndarray, base_x_mm: float = 0.0, voxel_mm: float = 0.5) -> "Reference":
+        """A fused cloud (the previous observation's model: it follows the
+        cuts made before it), without the base face fusion closed it with
+        (samples, not measurements)."""
+        pts = np.asarray(points, dtype=np.float64)
+        return cls(pts[pts[:, 0] > base_x_mm + voxel_mm / 2])
+
 
 def register_view(points: np.ndarray, reference: Reference, cfg: RegistrationConfig) -> tuple[np.ndarray, dict]:
     """One view's points (P, mm) registered to the reference: the corrected
     points (unchanged when rejected) and a report {accepted, fitness,
     rmse_mm, shift_mm, turn_deg, reason}."""
+    t, report = register_transform(points, reference, cfg)
+    if not report["accepted"]:
+        return points, report
+    pts = np.asarray(points, dtype=np.float64)
+    return pts @ t[:3, :3].T + t[:3, 3], report
+
+
+def register_transform(points: np.ndarray, reference: Reference, cfg: RegistrationConfig) -> tuple[np.ndarray, dict]:
+    """The correction (4x4, P, mm) that registers a view to the reference
+    (identity when rejected) and its report.
+
+    Only the part of the view that lies on the model takes part: points
+    within ``max_mm`` of it whose normal agrees with the model's within
+    ``max_normal_deg``. A face cut since the model was made is either deeper
+    than ``max_mm`` or, near its rim where it is shallow, inclined to the
+    surface it cut (a flat on a cylinder, a chamfer on a box), so it is left
+    out instead of dragging the view onto itself; the ICP runs on the rest,
+    ``rounds`` times from its own result. ``fitness`` is the share of the
+    whole view matched."""
     import open3d as o3d
     reg = o3d.pipelines.registration
     src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
-    if cfg.max_points and len(src.points) > cfg.max_points:
-        # every k-th point: real samples (voxel means would cut the corners off)
-        src = src.uniform_down_sample(int(np.ceil(len(src.points) / cfg.max_points)))
     report = {"accepted": False, "fitness": 0.0, "rmse_mm": 0.0, "shift_mm": 0.0, "turn_deg": 0.0, "reason": ""}
     if len(src.points) < 20:
         report["reason"] = f"{len(src.points)} points: too few to register"
-        return points, report
-    est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=cfg.tukey_mm))
-    res = reg.registration_icp(src, reference.pcd, cfg.max_mm, np.eye(4), est,
-                               reg.ICPConvergenceCriteria(max_iteration=cfg.iterations))
-    t = _observable(np.asarray(res.transformation), src, reference, cfg)
+        return np.eye(4), report
+    if cfg.max_normal_deg > 0:
+        src.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=1.5, max_nn=30))
+    if cfg.max_points and len(src.points) > cfg.max_points:
+        # every k-th point: real samples (voxel means would cut the corners off)
+        src = src.uniform_down_sample(int(np.ceil(len(src.points) / cfg.max_points)))
     src_pts = np.asarray(src.points)
+    model_pts, model_n = np.asarray(reference.pcd.points), np.asarray(reference.pcd.normals)
+    est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=cfg.tukey_mm))
+    t = np.eye(4)
+    on_model = np.ones(len(src_pts), dtype=bool)
+    res = None
+    for _ in range(max(1, cfg.rounds)):
+        if cfg.max_normal_deg > 0:
+            moved = src_pts @ t[:3, :3].T + t[:3, 3]
+            d2, idx = shape.nearest_sq(moved, model_pts)
+            agree = np.abs((np.asarray(src.normals) @ t[:3, :3].T * model_n[idx[:, 0]]).sum(axis=1))
+            on_model = (d2[:, 0] <= cfg.max_mm ** 2) & (agree >= np.cos(np.radians(cfg.max_normal_deg)))
+        if on_model.sum() < 20:
+            break
+        part = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(src_pts[on_model]))
+        res = reg.registration_icp(part, reference.pcd, cfg.max_mm, t, est,
+                                   reg.ICPConvergenceCriteria(max_iteration=cfg.iterations))
+        t = _observable(np.asarray(res.transformation), part, reference, cfg)
+    if res is None:
+        report["reason"] = (f"{int(on_model.sum())} of {len(src_pts)} points on the model: "
+                            "the view does not match the model")
+        return np.eye(4), report
+    fitness = float(res.fitness) * float(on_model.mean())
     moved = src_pts @ t[:3, :3].T + t[:3, 3]
     shift = float(np.linalg.norm(moved - src_pts, axis=1).max())
     turn = float(np.degrees(np.linalg.norm(geometry.matrix_to_rotvec(t[:3, :3]))))
-    report.update(fitness=float(res.fitness), rmse_mm=float(res.inlier_rmse), shift_mm=shift, turn_deg=turn)
-    if res.fitness < cfg.min_fitness:
-        report["reason"] = f"fitness {res.fitness:.2f} < {cfg.min_fitness}: the view does not match the model"
+    report.update(fitness=fitness, rmse_mm=float(res.inlier_rmse), shift_mm=shift, turn_deg=turn)
+    if fitness < cfg.min_fitness:
+        report["reason"] = f"fitness {fitness:.2f} < {cfg.min_fitness}: the view does not match the model"
     elif res.inlier_rmse > cfg.max_rmse_mm:
         report["reason"] = f"inlier rmse {res.inlier_rmse:.3f} mm > {cfg.max_rmse_mm}"
     elif shift > cfg.max_shift_mm or turn > cfg.max_turn_deg:
@@ -151,9 +210,58 @@ def register_view(points: np.ndarray, reference: Reference, cfg: RegistrationCon
                             f"{cfg.max_turn_deg} deg: implausible for a calibrated cell")
     else:
         report["accepted"] = True
-        pts = np.asarray(points, dtype=np.float64)
-        return pts @ t[:3, :3].T + t[:3, 3], report
-    return points, report
+        return t, report
+    return np.eye(4), report
+
+
+def pose_matrix(pose) -> np.ndarray:
+    """[X, Y, Z (m), rx, ry, rz] -> 4x4 with the translation in mm."""
+    pose = np.asarray(pose, dtype=float)
+    m = np.eye(4)
+    m[:3, :3] = geometry.rotvec_to_matrix(pose[3:])
+    m[:3, 3] = pose[:3] / geometry.MM
+    return m
+
+
+def matrix_pose(m: np.ndarray) -> np.ndarray:
+    return np.concatenate([m[:3, 3] * geometry.MM, geometry.matrix_to_rotvec(m[:3, :3])])
+
+
+@dataclass
+class SensorCorrection:
+    """What the registrations learnt of the sensor's reported pose: a rigid
+    correction in the world (mm), reported -> true. The cell's largest pose
+    error is the hand-eye calibration's, fixed per cell, so what the views
+    of an uncut part measured of it holds for the views of the cut part
+    later, where little of the model is left to register to."""
+    matrix: np.ndarray = field(default_factory=lambda: np.eye(4))
+    views: int = 0               # accepted registrations it was estimated from (0: none, identity)
+
+    def summary(self) -> dict:
+        """What the reply and the status say of it: its size (mm, deg at the origin of the world)."""
+        return {"views": int(self.views), "shift_mm": round(float(np.linalg.norm(self.matrix[:3, 3])), 4),
+                "turn_deg": round(float(np.degrees(np.linalg.norm(geometry.matrix_to_rotvec(self.matrix[:3, :3])))), 4)}
+
+    def apply(self, view: View) -> View:
+        if not self.views:
+            return view
+        return view._replace(sensor_pose=matrix_pose(self.matrix @ pose_matrix(view.sensor_pose)))
+
+    @classmethod
+    def estimate(cls, views: list[View], transforms: list[np.ndarray | None], prior: "SensorCorrection") -> "SensorCorrection":
+        """From the accepted views' corrections t_i (in P, of views already
+        corrected by ``prior``): each says the world was off by
+        F_i t_i F_i^-1, F_i the follower's pose; their mean (rotation vectors
+        and translations: the corrections are small) composed with the prior."""
+        world = [pose_matrix(v.follower_pose) @ t @ np.linalg.inv(pose_matrix(v.follower_pose))
+                 for v, t in zip(views, transforms) if t is not None]
+        if not world:
+            return prior
+        rot = np.mean([geometry.matrix_to_rotvec(w[:3, :3]) for w in world], axis=0)
+        m = np.eye(4)
+        m[:3, :3] = geometry.rotvec_to_matrix(rot)
+        m[:3, 3] = np.mean([w[:3, 3] for w in world], axis=0)
+        return cls(matrix=m @ prior.matrix, views=len(world))
 
 
 def _observable(t: np.ndarray, src, reference: Reference, cfg: RegistrationConfig) -> np.ndarray:
@@ -188,6 +296,7 @@ class Fused:
     counts: dict = field(default_factory=dict)   # points left after each stage
     compute_s: float = 0.0
     registration: list = field(default_factory=list)   # one report per view (register_view); empty: not registered
+    correction: SensorCorrection = field(default_factory=SensorCorrection)   # for the next observation
 
 
 def view_in_workpiece_frame(view: View) -> np.ndarray:
@@ -198,22 +307,31 @@ def view_in_workpiece_frame(view: View) -> np.ndarray:
 
 
 def fuse(views: list[View], cfg: FusionConfig, reference: Reference | None = None,
-         registration: RegistrationConfig | None = None) -> Fused:
+         registration: RegistrationConfig | None = None, correction: SensorCorrection | None = None) -> Fused:
     """The views fused into one cloud in P; with a reference (and
-    registration enabled) each view is registered to it first."""
+    registration enabled) each view is registered to it first, its sensor
+    pose corrected by what earlier registrations learnt (``correction``)."""
     import open3d as o3d
     t0 = time.perf_counter()
     counts: dict[str, int] = {}
+    registering = reference is not None and registration is not None and registration.enabled
+    prior = correction if correction is not None and registering else SensorCorrection()
+    views = [prior.apply(v) for v in views]
     parts = [view_in_workpiece_frame(v) for v in views]
     parts = [p[np.isfinite(p).all(axis=1)] for p in parts]
     counts["captured"] = sum(len(p) for p in parts)
     parts = [p[np.all((p >= cfg.crop_lo) & (p <= cfg.crop_hi), axis=1)] for p in parts]
     counts["cropped"] = sum(len(p) for p in parts)
     reports: list[dict] = []
-    if reference is not None and registration is not None and registration.enabled:
-        done = [register_view(p, reference, registration) for p in parts]
+    learnt = prior
+    if registering:
+        assert reference is not None and registration is not None
+        done = [register_transform(p, reference, registration) for p in parts]
         reports = [r for _, r in done]
-        parts = [p for p, r in done if r["accepted"] or not registration.drop_rejected]
+        if sum(r["accepted"] for r in reports) >= registration.correction_min_views:
+            learnt = SensorCorrection.estimate(views, [t if r["accepted"] else None for t, r in done], prior)
+        parts = [p @ t[:3, :3].T + t[:3, 3] for p, (t, _) in zip(parts, done)]
+        parts = [p for p, r in zip(parts, reports) if r["accepted"] or not registration.drop_rejected]
     pts = np.concatenate(parts) if parts else np.zeros((0, 3))
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
     if cfg.outliers_first:
@@ -230,7 +348,7 @@ def fuse(views: list[View], cfg: FusionConfig, reference: Reference | None = Non
         out = np.concatenate([out, base_face(out, cfg.base_x_mm, cfg.voxel_mm or shape.surface_spacing(out))])
     counts["closed"] = len(out)
     return Fused(points=out.astype(np.float32), counts=counts, compute_s=time.perf_counter() - t0,
-                 registration=reports)
+                 registration=reports, correction=learnt)
 
 
 def _remove_outliers(pcd, cfg: FusionConfig):

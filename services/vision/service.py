@@ -1,11 +1,16 @@
 """`decompgrind run vision`: one observation per vision/observe query.
 
-vision/observe {views?, workpiece?}: for each viewpoint of the tour the
+vision/observe {views?, workpiece?, episode?}: for each viewpoint of the tour the
 source captures a view (simulated cell: ctl/move, then hw/sensor/capture);
 the views are fused and filtered in P (fusion.py), published on vision/cloud
 {t, id, points, frame "P", views}, kept as the latest cloud, and the reply is
 {id, n, compute_s, tour_s, t}. ``workpiece`` (a shipped name or a TOML
 path; default the ``vision.workpiece`` setting) gives the crop bounds.
+``episode`` (any string; the sequencer sends one per hw/reset) keeps what
+registration learns between the observations of one episode: the
+correction of the sensor's pose, and the last fused cloud as the model when
+``registration.reference = "previous"``. A new episode starts afresh, so a
+run stays a function of its seed; without one nothing is carried.
 tour_s is the observation's motion and capture time: in lockstep the cell
 time from the first capture to the end of the last (the captures charge
 their dwell), on the wall clock the elapsed time of the whole tour;
@@ -27,7 +32,7 @@ from decompgrind.shared import workpiece as workpieces
 from decompgrind.shared.runtime import Node, ReplyError
 from decompgrind.shared.settings import SettingsError
 
-from .fusion import FusionConfig, Fused, Reference, RegistrationConfig, fuse
+from .fusion import FusionConfig, Fused, Reference, RegistrationConfig, SensorCorrection, fuse
 from .sources import FileSource, SimSource, Source, SourceError, capture_tour
 
 log = logging.getLogger("decompgrind.vision")
@@ -62,6 +67,8 @@ class Vision:
         self.last_registration: list[dict] = []
         self._workpieces: dict[str, workpieces.Workpiece] = {}
         self._references: dict[str, Reference] = {}
+        # (episode, workpiece) -> (sensor pose correction, last fused points)
+        self._episode: tuple[tuple[str, str], SensorCorrection, np.ndarray | None] | None = None
 
     def workpiece(self, name: str) -> workpieces.Workpiece | None:
         if not name:
@@ -87,10 +94,25 @@ class Vision:
             self._references[name] = Reference.of_workpiece(wp)
         return self._references[name]
 
+    def carried(self, key: tuple[str, str] | None, name: str) -> tuple[Reference | None, SensorCorrection, str]:
+        """The model and the pose correction for this observation: within an
+        episode what the previous one left, else the initial surface and none."""
+        initial = self.reference(name)
+        if key is None or self._episode is None or self._episode[0] != key or initial is None:
+            return initial, SensorCorrection(), "initial"
+        _, correction, previous = self._episode
+        if self.registration.reference == "previous" and previous is not None:
+            return Reference.of_cloud(previous, self.cfg["base_x_mm"], self.cfg["voxel_mm"]), correction, "previous"
+        return initial, correction, "initial"
+
     def observe(self, req: dict) -> dict:
         name = req.get("workpiece") or self.cfg["workpiece"]
         if not isinstance(name, str):
             raise ReplyError("vision/observe: workpiece: expected a name or a path")
+        episode = req.get("episode")
+        if episode is not None and not isinstance(episode, str):
+            raise ReplyError("vision/observe: episode: expected a string")
+        key = (episode, name) if episode else None
         fusion_cfg = FusionConfig.from_settings(self.cfg, self.bounds(name))
         n = req.get("views") or self.cfg["views"] or None
         with self.lock:
@@ -100,7 +122,10 @@ class Vision:
             except SourceError as exc:
                 self.failed += 1
                 raise ReplyError(f"vision/observe: {exc}") from None
-            fused: Fused = fuse(views, fusion_cfg, self.reference(name), self.registration)
+            reference, correction, reference_kind = self.carried(key, name)
+            fused: Fused = fuse(views, fusion_cfg, reference, self.registration, correction)
+            if key is not None:
+                self._episode = (key, fused.correction, fused.points)
             self.last_counts = fused.counts
             self.last_registration = fused.registration
             for i, r in enumerate(fused.registration):
@@ -129,13 +154,15 @@ class Vision:
                 "tour_s": float(max(tour_s, 0.0)), "t": float(t_end), "views": len(views),
                 "counts": {k: int(v) for k, v in fused.counts.items()},
                 "registration": [{k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()}
-                                 for r in fused.registration]}
+                                 for r in fused.registration],
+                "reference": reference_kind if fused.registration else "", "correction": fused.correction.summary()}
 
     def status(self) -> dict:
         return {"observations": self.observations, "failed": self.failed, "source": self.cfg["source"],
                 "latest": None if self.latest is None else {"id": self.latest["id"], "n": len(self.latest["points"])},
                 "last_counts": self.last_counts, "views_registered": self.registered,
-                "views_rejected": self.rejected, "last_registration": self.last_registration}
+                "views_rejected": self.rejected, "last_registration": self.last_registration,
+                "correction": None if self._episode is None else self._episode[1].summary()}
 
 
 def run(node: Node) -> None:

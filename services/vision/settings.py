@@ -40,5 +40,16 @@ DEFAULTS = {
         "max_shift_mm": 1.5,    # a larger correction is not a calibrated cell's error
         "max_turn_deg": 0.5,    # the cell's errors are about 0.05 deg per axis
         "drop_rejected": False,
+        # > 0: view points whose normal differs more from the model's (cut faces)
+        # take no part; off: on the uncut parts it drops the edges that hold a
+        # view in place and lets it turn (docs/vision.md)
+        "max_normal_deg": 0.0,
+        "rounds": 2,            # segment against the model and ICP, twice
+        "correction_min_views": 2,   # accepted views that re-estimate the sensor pose's correction
+        # The model of an episode's later observations: "initial" (the uncut
+        # surface; with the pose correction learnt where it still fits) or
+        # "previous" (the last fused cloud: follows the cuts, but a shallow cut
+        # parallel to a face since then drags the views; docs/vision.md).
+        "reference": "initial",
     },
 }
