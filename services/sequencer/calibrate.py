@@ -40,7 +40,6 @@ from decompgrind.shared import settings as settings_mod
 
 from .assets import Assets
 from .experiment import PAPER, WP_S
-from .runner import CellSession
 
 DENSITY_T1, DENSITY_T2 = 0.30, 0.60
 
@@ -72,13 +71,15 @@ def fit_step(k_r: float, gain: float, density_ref: float, times: dict[tuple[str,
     return new_k_r, new_gain, {"ratio_speed_1": ratio1, "ratio_speed_2": ratio2}
 
 
-def evaluate(k_r: float, gain: float, work: Path, say, log_dir: Path | None) -> dict:
-    """Demonstrations, their speeds, and the Demo-Speed rows at these constants."""
+def evaluate(k_r: float, gain: float, work: Path, say, log_dir: Path | None, engine: str = "bus") -> dict:
+    """Demonstrations, their speeds, and the Demo-Speed rows at these constants
+    (on a process set, or the in-process engine: services/engine)."""
+    from decompgrind.services.engine.engine import cell_class
     overrides = [f"simhw.material.k_r={k_r!r}", f"simhw.material.k_r_density_gain={gain!r}"]
-    assets = Assets(work, overrides=overrides, log=say, log_dir=log_dir)
+    assets = Assets(work, overrides=overrides, log=say, log_dir=log_dir, engine=engine)
     speeds = {"demo-speed-1": assets.demo_speed("WP-T1"), "demo-speed-2": assets.demo_speed("WP-T2")}
     rows: dict = {}
-    with CellSession(overrides=overrides, log_dir=log_dir) as cell:
+    with cell_class(engine)(overrides=overrides, log_dir=log_dir) as cell:
         for method, speed in speeds.items():
             for w in WP_S:
                 res = cell.run(w, method, 0, "single", {"speed_mm_s": speed})
@@ -114,7 +115,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--log-dir")
     parser.add_argument("--keep", help="keep each iteration's demonstrations under this folder")
     parser.add_argument("--json", action="store_true")
+    from decompgrind.services.engine.engine import add_engine_arg, check_engine_args
+    add_engine_arg(parser)
     args = parser.parse_args(argv)
+    check_engine_args(parser, args)
     say = lambda text: print(text, file=sys.stderr, flush=True)
     material = settings_mod.load("simhw")["simhw"]["material"]
     k_r = args.k_r if args.k_r is not None else material["k_r"]
@@ -126,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         for it in range(args.iterations + 1):
             say(f"[calibrate {it}] k_r = {k_r:.5f}, k_r_density_gain = {gain:.4f}")
-            ev = evaluate(k_r, gain, root / f"iter{it}", say, Path(args.log_dir) if args.log_dir else None)
+            ev = evaluate(k_r, gain, root / f"iter{it}", say, Path(args.log_dir) if args.log_dir else None, args.engine)
             ev["agreement"] = agreement(ev["rows"])
             history.append(ev)
             if it == args.iterations:
