@@ -134,7 +134,9 @@ class Vision:
                 else:
                     self.rejected += 1
                     log.warning("view %d: registration rejected (%s); %s", i, r["reason"],
-                                "left out" if self.registration.drop_rejected else "kept at its reported pose")
+                                "left out" if self.registration.drop_rejected else
+                                f"kept at its reported pose, corrected as {correction.views} views of this episode measured"
+                                if correction.views else "kept at its reported pose")
             if len(fused.points) == 0:
                 self.failed += 1
                 raise ReplyError(f"vision/observe: no points left after filtering ({fused.counts})")
