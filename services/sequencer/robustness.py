@@ -195,7 +195,8 @@ def cell_text(runs: list[dict]) -> str:
         return f"{v.mean():.{d}f}" + (f" +- {v.std():.{d}f}" if len(v) > 1 else "")
     failed = [r["end"] for r in runs if not r.get("ok", False)]
     text = f"{ms(err, 3)} ({ms(t, 1)} s; {ms(lim, 0)} %; contact {ms(contact, 0)} %)"
-    return text + (f" [{len(failed)} of {len(runs)}: {failed[0]}]" if failed else "") + (f" n={len(runs)}" if len(runs) > 1 else "")
+    why = "" if not failed else failed[0] if len(failed[0]) <= 90 else failed[0][:90] + "..."   # the run file has all
+    return text + (f" [{len(failed)} of {len(runs)}: {why}]" if failed else "") + (f" n={len(runs)}" if len(runs) > 1 else "")
 
 
 def table(runs: list[dict], conditions, methods, workpieces, fixed_policy: bool = False) -> str:
