@@ -360,30 +360,22 @@ def main(argv: list[str]) -> int:
         parser.error("--conditions: with --arms simhw only")
     if variants and not conditions:
         parser.error("--variant: with --conditions only")
-    if variants:
-        try:
-            r = measure_variants(variants, conditions, args.seconds, args.period, args.fifo, tuple(args.set))
-        except RuntimeError as exc:
-            print(f"decompgrind bench controller: {exc}", file=sys.stderr)
-            return 1
-        if args.json:
-            print(json.dumps(r))
-            return 0
-        for v in r["variants"]:
-            print(" ".join(v["controller_overrides"]) or "(defaults)")
-            report_conditions(v["conditions"])
-        return 0
     if conditions:
         try:
-            r = measure_conditions(conditions, args.seconds, args.period, args.fifo, tuple(args.set))
+            r = (measure_variants(variants, conditions, args.seconds, args.period, args.fifo, tuple(args.set))
+                 if variants else measure_conditions(conditions, args.seconds, args.period, args.fifo, tuple(args.set)))
         except RuntimeError as exc:
             print(f"decompgrind bench controller: {exc}", file=sys.stderr)
             return 1
         if args.json:
             print(json.dumps(r))
             return 0
-        print(f"controller loop, {r['seconds']:.0f} s per condition (demonstration on WP-T1, wall clock)")
-        report_conditions(r["conditions"])
+        if not variants:
+            print(f"controller loop, {r['seconds']:.0f} s per condition (demonstration on WP-T1, wall clock)")
+            report_conditions(r["conditions"])
+        for v in r.get("variants", []):
+            print(" ".join(v["controller_overrides"]) or "(defaults)")
+            report_conditions(v["conditions"])
         return 0
     runs = ("simhw", "ur") if args.arms == "both" else (args.arms,)
     period = 0.002 if args.arms == "both" else args.period
