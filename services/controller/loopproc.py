@@ -213,6 +213,8 @@ class LoopSide:
             now = time.monotonic()
             out = self.core.update(now, self.period, self.latest_pair())
             p0 = time.perf_counter()
+            if out.events:     # status first: an event never outruns the status that explains it
+                next_status = self._status(now, 0.0, pacer)
             self.publish(out)
             if out.command is not None:      # "write": the hand-off to the bus process
                 end = time.perf_counter()
@@ -234,6 +236,8 @@ class LoopSide:
                 self.publish(out)
                 self.core.inbox.wait_setpoint(out.wait_setpoint, wait_s, self.stopping.is_set)
                 out = self.core.update(time.monotonic(), self.period, pair)
+            if out.events:
+                next_status = self._status(now, 0.0)
             self.publish(out)
             if out.command is not None:
                 stats.add(time.perf_counter() - start, time.thread_time() - cpu0, 0.0, 0.0)
@@ -371,6 +375,18 @@ class BusSide:
                 waiter[1].extend((reply, error))
                 waiter[0].set()
 
+    def _handle(self, item: tuple) -> None:
+        what = item[0]
+        if what == "out":
+            self._out(*item[1:])
+        elif what == "stats":
+            self.stats.jobs.put(item[1])
+        elif what == "status":
+            # a snapshot every 0.1 s (and with every tick that has events) from
+            # the loop's own thread: the systemd watchdog's proof that it cycles
+            self.loop_status = item[1]
+            self.node.progress()
+
     def _drain_ring(self) -> None:
         assert self.exchange is not None
         self.exchange.drain_out_pipe()
@@ -385,22 +401,20 @@ class BusSide:
         ring = self.exchange.out_r if self.exchange is not None else None
         try:
             while True:
-                if ring is not None:
-                    ready = wait([self.conn, ring])
-                    self._drain_ring()
-                    if self.conn not in ready:
-                        continue
-                item = self.conn.recv()
-                what = item[0]
-                if what == "out":
-                    self._out(*item[1:])
-                elif what == "stats":
-                    self.stats.jobs.put(item[1])
-                elif what == "status":
-                    # a snapshot every 0.1 s from the loop's own thread: the
-                    # systemd watchdog's proof that the loop cycles
-                    self.loop_status = item[1]
-                    self.node.progress()
+                if ring is None:
+                    self._handle(self.conn.recv())
+                    continue
+                wait([self.conn, ring])
+                # a status snapshot the loop sent before a tick's events is
+                # taken first, so that status is never older than an event
+                # published after it; everything else keeps its order
+                later = []
+                while self.conn.poll(0):
+                    item = self.conn.recv()
+                    self._handle(item) if item[0] == "status" else later.append(item)
+                self._drain_ring()
+                for item in later:
+                    self._handle(item)
         except (EOFError, OSError):
             pass
         if not self.node.stopping.is_set():
