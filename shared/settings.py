@@ -33,7 +33,7 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 ENV_PREFIX = "DECOMPGRIND_"
 # DECOMPGRIND_ variables that are not settings (prefixes, after ENV_PREFIX):
 # the launcher's pid for its children, make-certs.sh's SANs, a test's model, the CLI's traceback switch.
-NOT_SETTINGS = ("LAUNCHER_PID", "SANS_", "RQ2_MODEL", "TRACEBACK")
+NOT_SETTINGS = ("LAUNCHER_PID", "SANS_", "RQ2_MODEL", "GRIND_MODEL", "WALL_GRIND_MODEL", "TRACEBACK")
 
 COMMON: dict[str, Any] = {
     "cell": "cell0",

@@ -99,5 +99,6 @@ def test_another_services_section_in_a_file_is_checked(tmp_path):
 
 def test_variables_that_are_not_settings_pass():
     env = {"DECOMPGRIND_LAUNCHER_PID": "1234", "DECOMPGRIND_SANS_ARMS": "DNS:arms", "DECOMPGRIND_RQ2_MODEL": "m.pt",
+           "DECOMPGRIND_GRIND_MODEL": "m.pt", "DECOMPGRIND_WALL_GRIND_MODEL": "m.pt",
            "DECOMPGRIND__PRIVATE": "x"}
     assert settings.load("router", env=env)["cell"] == "cell0"
