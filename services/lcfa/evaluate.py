@@ -21,6 +21,7 @@ can be passed instead.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import sys
@@ -132,7 +133,7 @@ def adaptation(rows: list[dict], ft_target: float) -> dict:
             "holds": bool(parts) and all(within.values()) and all(lower.values())}
 
 
-def evaluate(model: str | Path, workpieces: list[str], seeds: list[int], engine: Engine | None = None,
+def evaluate(model: str | Path, workpieces: list[str], seeds: list[int], engine: Engine | str = "bus",
              say: Callable[[str], None] = lambda text: None, timeout_s: float = TIMEOUT_S) -> dict:
     """Run every (part, seed) and judge it; the policy's evaluation record."""
     from .model import load_checkpoint
@@ -141,7 +142,9 @@ def evaluate(model: str | Path, workpieces: list[str], seeds: list[int], engine:
     demo = ck.training.get("demonstrations") or demonstration_forces(ck.recordings)
     ft_target, source = (demo["ft_mean"], "demonstrations") if demo else (PAPER_FT_N, "paper")
     rows = []
-    with (engine or lockstep_cell)(model) as cell:
+    if isinstance(engine, str):     # an engine by name (services/engine: bus | inprocess)
+        engine = functools.partial(lockstep_cell, engine=engine)
+    with engine(model) as cell:
         for wp in workpieces:
             for seed in seeds:
                 res = cell.run(wp, "proposed", seed, "single", {"segment_timeout_s": float(timeout_s)},
@@ -230,7 +233,7 @@ def main(argv: list[str]) -> int:
     from decompgrind.services.sequencer.runner import RunFailed
     try:
         result = evaluate(args.model, parts, seeds, say=say, timeout_s=args.timeout_s,
-                          engine=lambda m: lockstep_cell(m, engine=args.engine))
+                          engine=args.engine)
     except RunFailed as exc:
         print(f"decompgrind eval: {exc}", file=sys.stderr)
         return 1

@@ -78,10 +78,10 @@ def table(rows: list[dict], command: str) -> str:
 def rejudge(model: Path, before: dict, engine: str, say) -> dict:
     """The policy's closed-loop evaluation made again on the same parts and
     seeds with the settings in force now; stored in the checkpoint."""
-    from .evaluate import evaluate, lockstep_cell
+    from .evaluate import evaluate
     from .model import store_evaluation
     evaluation = evaluate(model, before["workpieces"], before["seeds"],
-                          engine=lambda m: lockstep_cell(m, engine=engine), say=say)
+                          engine=engine, say=say)
     evaluation["candidate"] = before.get("candidate")
     evaluation["judged_again"] = {"was": before.get("summary")}
     store_evaluation(model, evaluation)

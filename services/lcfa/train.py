@@ -283,7 +283,7 @@ def select_by_closed_loop(out_path: Path, result: TrainResult, ds: Dataset, sett
     epoch's weights when it fails; keep the first that passes (validation
     loss does not predict closed-loop behaviour, docs/lcfa.md). Returns the
     evaluation kept, the model id at --out, and the exit code (3: none passed)."""
-    from .evaluate import WP_S, describe_failure, evaluate, lockstep_cell, training_parts
+    from .evaluate import WP_S, describe_failure, evaluate, training_parts
     from .model import load_checkpoint, store_evaluation
     from decompgrind.services.sequencer.runner import RunFailed
     parts = workpieces.split(",") if workpieces else training_parts(ds.recordings) + list(WP_S)
@@ -300,7 +300,7 @@ def select_by_closed_loop(out_path: Path, result: TrainResult, ds: Dataset, sett
     for label, path in candidates:
         say(f"closed-loop evaluation of the {label} checkpoint on {', '.join(parts)} ...")
         try:
-            evaluation = evaluate(path, parts, [0], engine=lambda m: lockstep_cell(m, engine=engine), say=say)
+            evaluation = evaluate(path, parts, [0], engine=engine, say=say)
         except RunFailed as exc:
             print(f"decompgrind train: the closed-loop evaluation could not run: {exc}", file=sys.stderr)
             return None, load_checkpoint(out_path).model_id, 1
