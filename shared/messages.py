@@ -237,6 +237,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "cloud": array(3, ("<f4", "<f8"), min_rows=1), "target": array(3, ("<f4", "<f8"), min_rows=1),
         "horizon": OptionalField(integer(1, 16)), "seed": OptionalField(integer(0)),
         "target_planes": OptionalField(array(4, ("<f8", "<f4"))),
+        "overcut_ok": OptionalField(flag),      # the part was ground: it may lie below the target somewhere
     },
     "PlanReply": {
         "planes": array(3, ("<f8",)), "chamfer": floats(16), "removal": floats(16),

@@ -205,6 +205,27 @@ def test_bad_input_is_refused_with_a_reason(e1):
             planner.make_problem(c, t, CFG)
 
 
+def test_a_part_ground_below_the_target_is_planned_on_only_when_asked(e1):
+    """A fixed-duration segment can grind past its plane: the part then lies
+    below the target on that face. A fresh part must fit (else the target or
+    its frame is wrong); a ground one (overcut_ok) is planned on for what is
+    left above the target, the depth reported, up to overcut_max_mm."""
+    wp, cloud, target = e1
+    top = target[:, 0].max()
+    ground = cloud[cloud[:, 0] <= top - 2.0]                # 2 mm below the target on +X
+    with pytest.raises(planner.PlanError, match="target does not fit inside the workpiece"):
+        planner.make_problem(ground, target, CFG)
+    p = planner.plan_update(ground, target, CFG, horizon=2, target_planes=wp.target_planes, overcut_ok=True)
+    assert p.extra["overcut_mm"] == pytest.approx(2.0, abs=0.3)
+    assert p.predicted_error < p.initial_error                # what is left above the target is still cut
+    for theta, psi, x in p.planes:                            # and no plane cuts into the target
+        n = np.array([np.cos(psi) * np.cos(theta), np.cos(psi) * np.sin(theta), np.sin(psi)])
+        assert (target @ n).max() - x <= 0.02 + 1e-4
+    with pytest.raises(planner.PlanError, match="overcut_max_mm"):
+        planner.make_problem(cloud[cloud[:, 0] <= top - 6.0], target, CFG, overcut_ok=True)
+    assert planner.plan_update(cloud, target, CFG, horizon=1, target_planes=wp.target_planes).extra["overcut_mm"] == 0.0
+
+
 def test_device_setting():
     assert planner.pick_device("cpu").type == "cpu"
     assert planner.pick_device("auto").type == ("cuda" if torch.cuda.is_available() else "cpu")

@@ -63,6 +63,8 @@ def test_bad_requests_get_clear_errors_and_the_service_keeps_serving(start_servi
         ({"cloud": np.zeros((0, 3), np.float32), "target": target}, "cloud: 0 rows"),
         ({"cloud": nan_cloud, "target": target}, "NaN"),
         ({"cloud": cloud, "target": far_target}, "target does not fit inside the workpiece"),
+        ({"cloud": cloud, "target": far_target, "overcut_ok": True}, "overcut_max_mm"),
+        ({"cloud": cloud, "target": target, "overcut_ok": 1}, "overcut_ok"),
         ({"cloud": flat, "target": flat}, "flat"),
         ({"cloud": cloud[:, :2].copy(), "target": target}, "shape"),
     ]
@@ -74,4 +76,9 @@ def test_bad_requests_get_clear_errors_and_the_service_keeps_serving(start_servi
     assert np.asarray(reply["planes"]).shape == (1, 3)
     status = zquery(zsession, f"{CELL}/gcsp/status")
     assert status["rejected"]["gcsp/plan"] == len(cases)
-    assert status["plans"] == 1 and status["failed"] == 2
+    assert status["plans"] == 1 and status["failed"] == 3
+    # a part ground 2 mm below the target on +X: planned on when the request says it was ground
+    ground = cloud[cloud[:, 0] <= target[:, 0].max() - 2.0]
+    reply = zquery(zsession, key, {"cloud": ground, "target": target, "horizon": 1, "overcut_ok": True}, timeout=120)
+    assert reply["overcut_mm"] == pytest.approx(2.0, abs=0.3)
+    assert zquery(zsession, f"{CELL}/gcsp/status")["overcut"] == 1

@@ -50,6 +50,7 @@ class FakeCell:
         self.fail_at = fail_at or {}
         self.plan_steps = plan_steps
         self.plans = 0
+        self.overcut_ok: list[bool] = []
 
     def reset(self, workpiece, seed):
         self.calls.append("reset")
@@ -62,9 +63,10 @@ class FakeCell:
         self.t += OBSERVE_S
         return Observation(cloud=self.cloud.copy(), t=self.t, id=str(len(self.calls)))
 
-    def plan(self, cloud, horizon, seed):
+    def plan(self, cloud, horizon, seed, overcut_ok=False):
         self.calls.append("plan")
         self.plans += 1
+        self.overcut_ok.append(overcut_ok)
         if self.plan_steps is not None:
             return Plan(planes=np.array(self.plan_steps[:horizon]), plan_s=0.3)
         # the two faces with the most excess, deepest first, at most 4 mm a cut;
@@ -168,6 +170,8 @@ def test_observes_every_two_planning_steps_and_converges():
     # segments go to the controller as the method's control mode
     assert all(r["method"] == "policy" for r in cell.requests)
     assert cell.episodes[0]["state"] == "start" and cell.episodes[-1]["state"] == "end"
+    # the fresh part's plan must fit the target; once ground, it may lie below it
+    assert cell.overcut_ok[0] is False and all(cell.overcut_ok[1:]) and len(cell.overcut_ok) > 1
 
 
 def test_time_accounting_lockstep_charges_planning():

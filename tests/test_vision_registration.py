@@ -102,6 +102,23 @@ def test_a_cut_part_is_registered_with_the_correction_learnt_uncut(e3_cell):
     assert chamfer_of(carried, truth) < exact + 0.5 * (unregistered - exact)
 
 
+def test_a_rejected_view_is_placed_by_the_correction_its_tour_learnt(e3_cell):
+    """Cell 0's hand-eye error turns the uncut WP-E3's first view by more
+    than max_turn_deg: rejected, it still shares the sensor's error with the
+    accepted views, so it is placed with what they learnt of it."""
+    wp, cfg, uncut, _cut_exact, _cut, _truth = e3_cell
+    truth = wp.initial_surface(0.5)
+    f = fusion.fuse(uncut, cfg, fusion.Reference.of_workpiece(wp), registration())
+    rejected = [i for i, r in enumerate(f.registration) if not r["accepted"]]
+    assert rejected and f.correction.views >= 2
+    off = lambda p: float(np.sqrt(shape.nearest_sq(p[np.isfinite(p).all(axis=1)], truth)[0]).mean())
+    for i in rejected:
+        assert f.registration[i]["placed_by"] == "correction"
+        reported = off(fusion.view_in_workpiece_frame(uncut[i]))
+        placed = off(fusion.view_in_workpiece_frame(f.correction.apply(uncut[i])))
+        assert placed < 0.85 * reported          # measured: 0.264 -> 0.196 mm mean distance to the surface
+
+
 def test_a_grossly_wrong_view_of_a_cut_part_is_rejected(e3_cell):
     wp, cfg, uncut, _cut_exact, cut, truth = e3_cell
     initial = fusion.Reference.of_workpiece(wp)

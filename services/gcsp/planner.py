@@ -261,10 +261,10 @@ class Problem:
     """Everything that depends only on the observed cloud and the target."""
 
     def __init__(self, cloud: np.ndarray, target: np.ndarray, cfg: dict, device: torch.device | str = "cpu",
-                 target_planes: np.ndarray | None = None):
+                 target_planes: np.ndarray | None = None, overcut_ok: bool = False):
         self.cfg = cfg
         self.device = dev = torch.device(device)
-        cloud, target = self._validate(cloud, target, cfg)
+        cloud, target, self.overcut_mm = self._validate(cloud, target, cfg, overcut_ok)
         self.k_c = float(cfg["k_c"])
         self.tol = float(cfg["target_tolerance_mm"])
         tm = self.tm = target_model(target, target_planes, cfg, dev)
@@ -322,7 +322,13 @@ class Problem:
         self.evaluations = 0
 
     @staticmethod
-    def _validate(cloud: np.ndarray, target: np.ndarray, cfg: dict) -> tuple[np.ndarray, np.ndarray]:
+    def _validate(cloud: np.ndarray, target: np.ndarray, cfg: dict,
+                  overcut_ok: bool = False) -> tuple[np.ndarray, np.ndarray, float]:
+        """The inputs as float64 arrays, and how far the target sticks out of
+        the cloud's bounds (mm, 0 within fit_tolerance_mm). A fresh part's
+        target must fit (else the target or its frame is wrong); a part
+        already ground (``overcut_ok``) may have been cut below it, and the
+        planner plans on for what is left above it."""
         for name, arr in (("cloud", cloud), ("target", target)):
             arr = np.asarray(arr)
             if arr.ndim != 2 or arr.shape[1] != 3:
@@ -338,17 +344,19 @@ class Problem:
         lo, hi = cloud.min(0), cloud.max(0)
         tol = float(cfg["fit_tolerance_mm"])
         out = np.maximum(lo - target, target - hi).max(axis=1)
-        if (out > tol).any():
+        overcut = float(out.max()) if (out > tol).any() else 0.0
+        if overcut and (not overcut_ok or overcut > float(cfg["overcut_max_mm"])):
             raise PlanError(
                 f"target does not fit inside the workpiece: {int((out > tol).sum())} of {len(target)} target "
                 f"points lie outside the cloud's bounds by more than {tol} mm (up to {out.max():.2f} mm); "
                 f"cloud bounds {lo.round(2).tolist()}..{hi.round(2).tolist()}, target bounds "
-                f"{target.min(0).round(2).tolist()}..{target.max(0).round(2).tolist()}")
+                f"{target.min(0).round(2).tolist()}..{target.max(0).round(2).tolist()}"
+                + (f"; more than overcut_max_mm {cfg['overcut_max_mm']} below it on a ground part" if overcut_ok else ""))
         for name, arr in (("cloud", cloud), ("target", target)):
             span = arr.max(0) - arr.min(0)
             if (span < 1e-3).any():
                 raise PlanError(f"{name}: flat (extent {span.round(4).tolist()} mm): it spans no volume")
-        return cloud, target
+        return cloud, target, overcut
 
     # -- lookups
     def _norm_coords(self, p: torch.Tensor) -> torch.Tensor:
@@ -733,10 +741,11 @@ def cem_plan(problem: Problem, horizon: int | None = None, seed: int = 0, starts
     return _finish(problem, n, x, terms, t0, {"search": "cem"})
 
 
-def make_problem(cloud: np.ndarray, target: np.ndarray, cfg: dict, target_planes: np.ndarray | None = None) -> Problem:
+def make_problem(cloud: np.ndarray, target: np.ndarray, cfg: dict, target_planes: np.ndarray | None = None,
+                 overcut_ok: bool = False) -> Problem:
     with torch_threads(int(cfg["threads"])):
         try:
-            return Problem(cloud, target, cfg, pick_device(cfg["device"]), target_planes)
+            return Problem(cloud, target, cfg, pick_device(cfg["device"]), target_planes, overcut_ok)
         except shape.ShapeError as exc:   # e.g. a cloud on one tilted plane: no solid to cut
             raise PlanError(str(exc)) from None
 
@@ -763,13 +772,14 @@ def exact_terms(cloud: np.ndarray, target: np.ndarray, planes: np.ndarray, cfg: 
 
 
 def plan_update(cloud: np.ndarray, target: np.ndarray, cfg: dict, horizon: int | None = None, seed: int = 0,
-                target_planes: np.ndarray | None = None) -> Plan:
+                target_planes: np.ndarray | None = None, overcut_ok: bool = False) -> Plan:
     """One GCSP update as the service runs it: precompute, search, and report
     the chosen plan's terms with the exact model. ``plan_s`` covers it all."""
     t0 = time.perf_counter()
     with torch_threads(int(cfg["threads"])):
-        problem = make_problem(cloud, target, cfg, target_planes)
+        problem = make_problem(cloud, target, cfg, target_planes, overcut_ok)
         p = plan(problem, horizon, seed)
+    p.extra["overcut_mm"] = problem.overcut_mm
     exact = exact_terms(cloud, target, p.planes, cfg)
     p.extra.update(model_chamfer=p.chamfer.tolist(), model_removal=p.removal.tolist(), model_cost=p.cost)
     p.chamfer, p.removal, p.volume, p.height, p.lead = (exact[k] for k in ("chamfer", "removal", "volume", "height", "lead"))

@@ -36,6 +36,7 @@ def reply_message(p: planner.Plan) -> dict:
         "cost": float(p.extra.get("exact_cost", p.cost)),
         "model_cost": float(p.cost),
         "initial_error": float(p.initial_error),
+        "overcut_mm": float(p.extra.get("overcut_mm", 0.0)),
         "volume_mm3": [float(v) for v in p.volume],
         "height_mm": [float(v) for v in p.height],
         "lead_mm": [float(v) for v in p.lead],
@@ -54,7 +55,7 @@ class PlanServer:
         self.device = planner.pick_device(cfg["device"])
         self.publish = publish
         self.lock = threading.Lock()
-        self.stats = {"plans": 0, "failed": 0, "last_plan_s": None, "device": str(self.device)}
+        self.stats = {"plans": 0, "failed": 0, "overcut": 0, "last_plan_s": None, "device": str(self.device)}
 
     def on_plan(self, req: dict) -> dict:
         cfg, stats = self.cfg, self.stats
@@ -62,13 +63,18 @@ class PlanServer:
         with self.lock:
             try:
                 p = planner.plan_update(req["cloud"], req["target"], cfg, horizon=horizon,
-                                        seed=int(req.get("seed") or 0), target_planes=req.get("target_planes"))
+                                        seed=int(req.get("seed") or 0), target_planes=req.get("target_planes"),
+                                        overcut_ok=bool(req.get("overcut_ok", False)))
             except planner.PlanError as exc:
                 stats["failed"] += 1
                 raise ReplyError(f"gcsp/plan: {exc}") from None
         stats["plans"] += 1
         stats["last_plan_s"] = p.plan_s
         msg = reply_message(p)
+        if msg["overcut_mm"]:
+            stats["overcut"] += 1
+            log.warning("the part is cut up to %.2f mm below the target: planning for what is left above it",
+                        msg["overcut_mm"])
         self.publish(msg)
         log.info("planned H=%d in %.3f s: first plane %s, predicted error %.4f mm^2",
                  len(p.planes), p.plan_s, np.round(p.planes[0], 4).tolist(), p.predicted_error)

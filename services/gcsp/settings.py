@@ -11,6 +11,9 @@ DEFAULTS = {
     "psi_range_deg": [-90.0, 90.0],
     "target_tolerance_mm": 0.02,   # a cut may reach at most this far into the target
     "fit_tolerance_mm": 1.0,       # target points may stick out of the cloud's bounds this much
+    # a part already ground (plan request's overcut_ok) may lie below the
+    # target up to this: an overshooting segment; more is a wrong target or frame
+    "overcut_max_mm": 5.0,
     # geometry of the model (docs/gcsp.md)
     "max_cloud_points": 2500,      # the cloud is thinned to this for planning
     "max_target_points": 2000,

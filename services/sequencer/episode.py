@@ -63,6 +63,7 @@ class Plan:
     planes: np.ndarray           # (H, 3): [theta, psi, x] per planning step
     predicted_error: float = math.nan
     plan_s: float = 0.0          # the planner's own compute time (s)
+    overcut_mm: float = 0.0      # how far the part lies below the target (planned on: overcut_ok)
 
 
 @dataclass
@@ -83,7 +84,7 @@ class SegmentOutcome:
 class Ports(Protocol):
     def reset(self, workpiece: str, seed: int) -> float: ...
     def observe(self) -> Observation: ...
-    def plan(self, cloud: np.ndarray, horizon: int, seed: int) -> Plan: ...
+    def plan(self, cloud: np.ndarray, horizon: int, seed: int, overcut_ok: bool = False) -> Plan: ...
     def approach(self, plane: np.ndarray, lead_mm: float) -> MoveOutcome: ...
     def grind(self, request: dict) -> SegmentOutcome: ...
     def clock(self) -> float: ...
@@ -169,6 +170,7 @@ class EpisodeResult:
     curve: list[tuple[float, float]] = field(default_factory=list)   # (execution time, shape error)
     segments: list[SegmentRecord] = field(default_factory=list)
     final_cloud: np.ndarray | None = None
+    overcut_mm: float = 0.0              # the deepest cut below the target a plan saw (0: never over-cut)
 
     @property
     def force_limit_stops(self) -> int:
@@ -235,6 +237,7 @@ class EpisodeResult:
             "contact_ratio": self.contact_ratio,
             "segments_in_contact": len(self.contact_segments),
             "ft_max": self.ft_max,
+            "overcut_mm": self.overcut_mm,
         }
         if with_cloud and self.final_cloud is not None:
             out["final_cloud"] = np.ascontiguousarray(self.final_cloud, dtype=np.float32)
@@ -358,7 +361,11 @@ class Episode:
             return np.array([random_plane(cloud, self.rng, cfg.random_theta_max, cfg.random_psi_max,
                                           cfg.random_depth_mm) for _ in range(cfg.observe_every)])
         self._status("plan")
-        plan = self.ports.plan(cloud, cfg.horizon, int(cfg.seed * 1000 + self.k))
+        # once a segment has ground, the part may be cut below the target
+        # somewhere (a fixed duration overshoots): plan on for the rest
+        plan = self.ports.plan(cloud, cfg.horizon, int(cfg.seed * 1000 + self.k),
+                               overcut_ok=bool(self.result.segments))
+        self.result.overcut_mm = max(self.result.overcut_mm, plan.overcut_mm)
         charge = cfg.planning_time_s if cfg.lockstep else float(plan.plan_s)
         if cfg.lockstep:
             self._charged += charge

@@ -187,15 +187,17 @@ class BusPorts:
         self._advance(reply["t"])
         return Observation(cloud=cloud, t=self._t, id=cloud_id)
 
-    def plan(self, cloud: np.ndarray, horizon: int, seed: int) -> Plan:
+    def plan(self, cloud: np.ndarray, horizon: int, seed: int, overcut_ok: bool = False) -> Plan:
         req = {"cloud": np.ascontiguousarray(cloud, dtype=np.float32),
                "target": np.ascontiguousarray(self.target.cloud, dtype=np.float32),
                "horizon": int(horizon), "seed": int(seed)}
+        if overcut_ok:
+            req["overcut_ok"] = True
         if len(self.target.planes_nd):
             req["target_planes"] = self.target.planes_nd
         reply = self._query("gcsp/plan", req, self.s["query_timeout_s"])
         return Plan(planes=np.asarray(reply["planes"], dtype=float), predicted_error=reply["predicted_error"],
-                    plan_s=reply["plan_s"])
+                    plan_s=reply["plan_s"], overcut_mm=float(reply.get("overcut_mm", 0.0)))
 
     def approach(self, plane: np.ndarray, lead_mm: float) -> MoveOutcome:
         pose = geometry.surface_to_pose(plane, lead_mm, self.s["clearance_mm"])

@@ -306,6 +306,14 @@ def view_in_workpiece_frame(view: View) -> np.ndarray:
     return geometry.inverse_transform_points(world, np.asarray(view.follower_pose, dtype=float))
 
 
+def _finite(p: np.ndarray) -> np.ndarray:
+    return p[np.isfinite(p).all(axis=1)]
+
+
+def _crop(p: np.ndarray, cfg: FusionConfig) -> np.ndarray:
+    return p[np.all((p >= cfg.crop_lo) & (p <= cfg.crop_hi), axis=1)]
+
+
 def fuse(views: list[View], cfg: FusionConfig, reference: Reference | None = None,
          registration: RegistrationConfig | None = None, correction: SensorCorrection | None = None) -> Fused:
     """The views fused into one cloud in P; with a reference (and
@@ -316,11 +324,12 @@ def fuse(views: list[View], cfg: FusionConfig, reference: Reference | None = Non
     counts: dict[str, int] = {}
     registering = reference is not None and registration is not None and registration.enabled
     prior = correction if correction is not None and registering else SensorCorrection()
-    views = [prior.apply(v) for v in views]
+    reported = views
+    views = [prior.apply(v) for v in reported]
     parts = [view_in_workpiece_frame(v) for v in views]
-    parts = [p[np.isfinite(p).all(axis=1)] for p in parts]
+    parts = [_finite(p) for p in parts]
     counts["captured"] = sum(len(p) for p in parts)
-    parts = [p[np.all((p >= cfg.crop_lo) & (p <= cfg.crop_hi), axis=1)] for p in parts]
+    parts = [_crop(p, cfg) for p in parts]
     counts["cropped"] = sum(len(p) for p in parts)
     reports: list[dict] = []
     learnt = prior
@@ -331,6 +340,13 @@ def fuse(views: list[View], cfg: FusionConfig, reference: Reference | None = Non
         if sum(r["accepted"] for r in reports) >= registration.correction_min_views:
             learnt = SensorCorrection.estimate(views, [t if r["accepted"] else None for t, r in done], prior)
         parts = [p @ t[:3, :3].T + t[:3, 3] for p, (t, _) in zip(parts, done)]
+        if learnt is not prior:
+            # a rejected view shares the sensor's hand-eye error with the
+            # accepted ones: place it with what they just learnt of it
+            for i, r in enumerate(reports):
+                if not r["accepted"]:
+                    parts[i] = _crop(_finite(view_in_workpiece_frame(learnt.apply(reported[i]))), cfg)
+                    r["placed_by"] = "correction"
         parts = [p for p, r in zip(parts, reports) if r["accepted"] or not registration.drop_rejected]
     pts = np.concatenate(parts) if parts else np.zeros((0, 3))
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
