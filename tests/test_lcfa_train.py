@@ -141,3 +141,30 @@ def test_resume_refuses_other_settings(recordings, tmp_path):
     import torch
     torch.save(torch_state, train.resume_file(out))
     assert train.main(base + ["--resume"]) == 2
+
+
+def test_several_initialisations_keep_the_lowest_validation_loss(recordings, tmp_path):
+    """--inits N trains N initialisations on the seed's split and keeps the
+    one with the lowest validation loss; each is the run its own seed gives."""
+    def run(out, *extra):
+        buf = io.StringIO()
+        with contextlib.redirect_stdout(buf):
+            code = train.main(["--recordings", str(recordings[0].parent / "*.mcap"), "--out", str(out),
+                               "--hidden", "8", "--layers", "1", "--window", "10", "--epochs", "6", "--phases", "2",
+                               "--device", "cpu", "--threads", "1", "--json", "--quiet", "--no-eval", *extra])
+        assert code == 0
+        return json.loads(buf.getvalue())
+    three = run(tmp_path / "three.pt", "--inits", "3")
+    inits = three["initialisations"]
+    assert [i["seed"] for i in inits] == [0, train.init_seed(0, 1), train.init_seed(0, 2)]
+    losses = [i["val_loss"] for i in inits]
+    assert len(set(losses)) == 3                       # other weights, other losses
+    assert three["val_loss"] == min(losses) and three["kept_initialisation"] == losses.index(min(losses))
+    # the first initialisation is the one-initialisation run of the same seed
+    one = run(tmp_path / "one.pt")
+    assert one["val_loss"] == pytest.approx(losses[0], rel=1e-12) and "initialisations" not in one
+    assert model.load_checkpoint(tmp_path / "three.pt").settings["inits"] == 3
+    assert "inits" not in model.load_checkpoint(tmp_path / "one.pt").settings
+    with contextlib.redirect_stderr(io.StringIO()):
+        assert train.main(["--recordings", str(recordings[0].parent / "*.mcap"), "--out", str(tmp_path / "x.pt"),
+                           "--inits", "2", "--resume", "--quiet", "--no-eval"]) == 2

@@ -96,6 +96,8 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--patience", type=int)
     parser.add_argument("--phases", type=int)
     parser.add_argument("--input-noise", type=float)
+    parser.add_argument("--inits", type=int, help="initialisations per seed, the lowest validation loss kept "
+                        "(train --inits; default 1)")
     parser.add_argument("--hidden", type=int)
     parser.add_argument("--layers", type=int)
     parser.add_argument("--rejudge", action="store_true",
@@ -117,7 +119,7 @@ def main(argv: list[str]) -> int:
     except ValueError:
         parser.error(f"--train-seeds {args.train_seeds!r}: e.g. 0-9 or 0,3,5")
     extra: list[str] = []
-    for flag in ("epochs", "patience", "phases", "input_noise", "hidden", "layers"):
+    for flag in ("epochs", "patience", "phases", "input_noise", "inits", "hidden", "layers"):
         if getattr(args, flag) is not None:
             extra += [f"--{flag.replace('_', '-')}", str(getattr(args, flag))]
     if args.keep_retract:

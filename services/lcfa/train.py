@@ -17,7 +17,7 @@ import json
 import math
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
@@ -277,6 +277,12 @@ def load_resume(path: Path, identity: dict) -> dict:
     return state
 
 
+def init_seed(seed: int, i: int) -> int:
+    """The seed of the seed's i-th further initialisation (i >= 1): far from
+    every training seed a user would pass (0..9, 0..999)."""
+    return seed + 1_000_003 * i
+
+
 def select_by_closed_loop(out_path: Path, result: TrainResult, ds: Dataset, settings_used: dict, training: dict,
                           workpieces: str | None, quiet: bool, engine: str = "bus") -> tuple[dict | None, str, int]:
     """Judge the best-validation checkpoint in closed loop, and the last
@@ -374,6 +380,14 @@ def run(args: argparse.Namespace) -> int:
                        device=pick(args.device, lc["device"]), shift_mm=pick(args.shift_mm, tc["shift_mm"]),
                        input_noise=pick(args.input_noise, tc["input_noise"]))
     end_at_demo = bool(tc["end_at_demonstration"]) and not args.keep_retract
+    inits = int(args.inits)
+    if inits < 1 or inits > 16:
+        print(f"decompgrind train: --inits {inits}: between 1 and 16", file=sys.stderr)
+        return 2
+    if inits > 1 and args.resume:
+        print("decompgrind train: --resume goes on with one initialisation's state: use it without --inits",
+              file=sys.stderr)
+        return 2
     threads = pick(args.threads, tc["threads"])
     if threads > 0:
         torch.set_num_threads(threads)
@@ -404,6 +418,8 @@ def run(args: argparse.Namespace) -> int:
     settings_used = {"decimation": lc["decimation"], "period_s": lc["period_s"], "window": tcfg.window, "train": asdict(tcfg),
                      "phases": pick(args.phases, tc["phases"]), "val_fraction": tc["val_fraction"],
                      "demonstrated_only": bool(args.demonstrated_only), "end_at_demonstration": end_at_demo}
+    if inits > 1:       # absent at 1, so the one-initialisation recipe keeps its model ids
+        settings_used["inits"] = inits
     out_path = Path(args.out)
     state_path = resume_file(out_path)
     identity = {"architecture": asdict(arch), "settings": settings_used,
@@ -418,20 +434,38 @@ def run(args: argparse.Namespace) -> int:
         if not args.quiet:
             print(f"resuming from epoch {resume['epoch']} ({state_path})", file=sys.stderr)
 
+    best_so_far = [math.inf]       # over the initialisations trained so far
+
     def on_epoch(snap: Snapshot) -> None:
         # the best epoch is a usable checkpoint at --out as soon as it exists
-        if snap.improved:
+        if snap.improved and snap.state["best_val_loss"] < best_so_far[0]:
+            best_so_far[0] = snap.state["best_val_loss"]
             save_checkpoint(out_path, snap.net, ds.norm, ds.output_lo, ds.output_hi, settings_used, ds.recordings,
                             {"partial": True, "best_epoch": snap.epoch, "val_loss": snap.state["best_val_loss"]})
-        _save_state(state_path, {**snap.state, "identity": identity})
+        if inits == 1:
+            _save_state(state_path, {**snap.state, "identity": identity})
 
-    result = train_policy(ds, arch, tcfg, None if args.quiet else _progress_printer(), on_epoch, resume)
+    # Initialisation i > 0 draws its weights and batches from another seed;
+    # the split stays the seed's, so their validation losses compare.
+    results = []
+    for i in range(inits):
+        cfg_i = tcfg if i == 0 else replace(tcfg, seed=init_seed(tcfg.seed, i))
+        if inits > 1 and not args.quiet:
+            print(f"initialisation {i + 1} of {inits} (seed {cfg_i.seed})", file=sys.stderr)
+        results.append(train_policy(ds, arch, cfg_i, None if args.quiet else _progress_printer(), on_epoch,
+                                    resume if i == 0 else None))
+    result = min(results, key=lambda r: r.val_loss)
     training = {"val_loss": result.val_loss, "train_loss": result.train_loss, "best_epoch": result.best_epoch,
                 "epochs_run": result.epochs_run, "stopped_early": result.stopped_early, "seconds": result.seconds,
                 "baseline_mean_loss": result.baselines["mean"], "baseline_mirror_loss": result.baselines["mirror"],
                 "baseline_skip_loss": result.baselines["skip"],
                 "val_rmse": result.val_rmse, "val_loss_per_number": result.val_loss_per_number,
                 "skip": [float(v) for v in ds.norm.skip], "held_out": bool(ds.val), **info}
+    if inits > 1:
+        training["initialisations"] = [{"seed": tcfg.seed if i == 0 else init_seed(tcfg.seed, i),
+                                        "val_loss": r.val_loss, "best_epoch": r.best_epoch,
+                                        "epochs_run": r.epochs_run} for i, r in enumerate(results)]
+        training["kept_initialisation"] = results.index(result)
     from .evaluate import demonstration_forces
     training["demonstrations"] = demonstration_forces(ds.recordings)
     model_id = save_checkpoint(out_path, result.net, ds.norm, ds.output_lo, ds.output_hi, settings_used,

@@ -22,6 +22,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--patience", type=int, help="early stopping: epochs without improvement")
     parser.add_argument("--device", help="auto | cpu | cuda")
     parser.add_argument("--seed", type=int)
+    parser.add_argument("--inits", type=int, default=1,
+                        help="train this many initialisations of the seed on the same split, keep the one with the "
+                             "lowest validation loss (default 1; docs/lcfa.md, 'Reliability')")
     parser.add_argument("--threads", type=int, help="torch threads (0: torch's default)")
     parser.add_argument("--shift-mm", type=float, help="random normal-position offset per training sequence")
     parser.add_argument("--input-noise", type=float, help="input noise in units of each input's spread")
