@@ -44,3 +44,17 @@ def test_table_from_stored_runs():
     assert "| none | proposed | not run | not run |" in rows
     fixed = robustness.table([run], ["demonstrator"], ["proposed"], ["WP-E1"], fixed_policy=True)
     assert "| demonstrator | proposed (= none: the policy's demonstrator in every row) | not run |" in fixed
+
+
+def test_the_demonstrator_on_policy_is_the_experiments_of_that_training_seed(tmp_path):
+    """Proposed's rows with the demonstrator on run RQ1's policy: the same
+    folder and recipe as the experiment's assets for the training seed, so
+    the same cached policy (by provenance); off, its own under demonstrator-off/."""
+    from decompgrind.services.sequencer.assets import Assets
+    from decompgrind.services.sequencer.experiment import EXPERIMENT_TRAINING
+    study = robustness.Study(tmp_path / "out", tmp_path / "models", train_seed=1)
+    experiment = Assets(tmp_path / "models", train_args=list(EXPERIMENT_TRAINING)).with_train_args(["--seed", "1"])
+    on, off = study.assets(True), study.assets(False)
+    assert on.root == experiment.root and on.recipe("wp-t") == experiment.recipe("wp-t")
+    assert off.root == tmp_path / "models" / "demonstrator-off" and off.recipe("wp-t") == experiment.recipe("wp-t")
+    assert off.overrides == robustness.DEMONSTRATOR_OFF and on.overrides == []

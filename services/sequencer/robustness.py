@@ -16,7 +16,10 @@ Each condition switches them on or off with simhw/vision settings:
 
 For Proposed the demonstrator on/off picks the policy: one trained on
 demonstrations collected with the demonstrator of that condition (the
-experiment's recipe, services/sequencer/assets.py, under --models). With
+experiment's recipe and ``--train-seed``, services/sequencer/assets.py):
+demonstrator on, the experiment's own (``--models`` is the experiment's
+folder, so it is RQ1's policy of that training seed); off, one trained on
+demonstrations under ``<models>/demonstrator-off``. With
 ``--model`` one given WP-T policy (RQ1's: trained on the default cell, the
 demonstrator on) serves every condition instead: then the demonstrator is on
 in every Proposed row, through the policy, and Proposed's ``demonstrator``
@@ -86,10 +89,11 @@ def plan(conditions, methods, workpieces, seeds, fixed_policy: bool = False) -> 
 
 class Study:
     def __init__(self, out: Path, models: Path, clock: str = "lockstep", log_dir: Path | None = None,
-                 say=print, engine: str = "bus", model: Path | None = None):
+                 say=print, engine: str = "bus", model: Path | None = None, train_seed: int = 0):
         self.out, self.models, self.clock, self.log_dir, self.say = Path(out), Path(models), clock, log_dir, say
         self.engine = engine            # bus: a process set over Zenoh; inprocess: services/engine
         self.model = Path(model).resolve() if model else None   # one policy for every condition
+        self.train_seed = train_seed
 
     def run_file(self, cond: str, method: str, wp: str, seed: int) -> Path:
         return self.out / "runs" / f"{cond}__{method}__{wp}__s{seed}.json"
@@ -104,8 +108,9 @@ class Study:
     def assets(self, demonstrator_on: bool) -> Assets:
         if self.model is not None:      # the demonstrations beside the given policy
             return Assets(self.model.parent, clock=self.clock, log=self.say, engine=self.engine)
-        sub = "demonstrator-on" if demonstrator_on else "demonstrator-off"
-        return Assets(self.models / sub, clock=self.clock, train_args=EXPERIMENT_TRAINING, log=self.say,
+        root = self.models if demonstrator_on else self.models / "demonstrator-off"
+        return Assets(root, clock=self.clock, train_args=[*EXPERIMENT_TRAINING, "--seed", str(self.train_seed)],
+                      log=self.say,
                       overrides=[] if demonstrator_on else list(DEMONSTRATOR_OFF), log_dir=self.log_dir,
                       engine=self.engine)
 
@@ -221,8 +226,11 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--workpieces", default=",".join(WP_E))
     parser.add_argument("--seeds", default="0", help="comma-separated episode seeds")
     parser.add_argument("--out", default=str(REPO_ROOT / "results" / "robustness"))
-    parser.add_argument("--models", default=str(REPO_ROOT / "models" / "robustness"),
-                        help="the two WP-T policies (demonstrator on / off) and their demonstrations")
+    parser.add_argument("--models", default=str(REPO_ROOT / "models"),
+                        help="the experiment's policies and demonstrations (demonstrator on: RQ1's policy); the "
+                             "demonstrator-off policy and its demonstrations go in demonstrator-off/ under it")
+    parser.add_argument("--train-seed", type=int, default=0,
+                        help="training seed of the WP-T policies (default 0, the experiment's first)")
     parser.add_argument("--model", help="one WP-T policy for Proposed in every condition (RQ1's; its WP-T "
                         "demonstrations beside it in demos/ give CSP-Hyb's duration); not trained here")
     parser.add_argument("--log-dir", help="service logs")
@@ -249,7 +257,7 @@ def main(argv: list[str]) -> int:
     if args.model and not Path(args.model).is_file():
         parser.error(f"--model {args.model!r}: no such checkpoint")
     study = Study(Path(args.out), Path(args.models), log_dir=Path(args.log_dir) if args.log_dir else None, say=say,
-                  engine=args.engine, model=Path(args.model) if args.model else None)
+                  engine=args.engine, model=Path(args.model) if args.model else None, train_seed=args.train_seed)
     if not args.tables_only:
         try:
             study.execute(plan(conds, meths, wps, seeds, fixed_policy=study.model is not None))
