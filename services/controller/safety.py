@@ -84,6 +84,20 @@ def check_setpoint(msg: dict, cfg: dict) -> None:
             raise BadMessage(f"z_l_hat f[{axis}] = {z[4 + axis]} N over the limit {lim['setpoint_f_max_n']}")
 
 
+def _clamp(v: float, lo: float, hi: float) -> float:
+    """``max(lo, min(hi, v))`` spelled out, the same comparisons in the same
+    order (so the same value, NaN and signed zeros included) without two
+    builtin calls: the brake and the reference bound clamp on every cycle."""
+    v = v if v < hi else hi
+    return v if v > lo else lo
+
+
+def _bound(v: float, lo: float, hi: float) -> float:
+    """``min(max(v, lo), hi)`` spelled out (the other order than _clamp's)."""
+    v = lo if lo > v else v
+    return hi if hi < v else v
+
+
 def _finite(values: Sequence[float]) -> bool:
     # A sum is non-finite when any term is (NaN and inf propagate; +inf + -inf
     # is NaN) or when the terms are astronomically large, which no limit allows
@@ -178,8 +192,10 @@ class CommandGuard:
         return None
 
     def brake(self, leader: Arm, follower: Arm, mode: str = "brake") -> Commands:
-        def clipped(u):
-            return tuple(max(-m, min(m, v)) for v, m in zip(u, self.u_max))
+        m0, m1 = self.u_max[0], self.u_max[1]
+
+        def clipped(u: Sequence[float]) -> tuple[float, float]:
+            return (_clamp(u[0], -m0, m0), _clamp(u[1], -m1, m1))
         return Commands(clipped(law.brake_input(self.g, leader.dx)), clipped(law.brake_input(self.g, follower.dx)),
                         self.clamp_pose("leader", with_xz(leader.pose, leader.x)),
                         self.clamp_pose("follower", with_xz(follower.pose, follower.x)),
@@ -187,7 +203,8 @@ class CommandGuard:
 
     def clamp_pose(self, arm: str, pose: Sequence[float]) -> tuple[float, ...]:
         lo, hi = self.box[arm]
-        return tuple(max(lo[i], min(hi[i], pose[i])) for i in range(3)) + tuple(pose[3:])
+        return (_clamp(pose[0], lo[0], hi[0]), _clamp(pose[1], lo[1], hi[1]),
+                _clamp(pose[2], lo[2], hi[2])) + tuple(pose[3:])
 
     def inside(self, arm: str, pose: Sequence[float]) -> bool:
         lo, hi = self.box[arm]
@@ -257,24 +274,35 @@ class ReferenceBound:
             return tuple(z)
         out = list(z)
         what = []
+        # min/max spelled out as in _clamp (the same comparisons in the same order)
         for a in (0, 1):
-            budget = min(self.budget[a] + self.rate[a] * dt, self.budget_max[a])
+            budget = self.budget[a] + self.rate[a] * dt
+            budget_max = self.budget_max[a]
+            budget = budget_max if budget_max < budget else budget   # min(budget, budget_max)
             want = z[a] - follower.x[a]
             prev = self.lead[a]
-            cap = min(self.lead_max, self.margin[a] + self.gap_per_n[a] * abs(follower.f[a]))
-            lead = min(max(want, min(prev, 0.0) - budget), max(prev, 0.0) + budget)
-            lead = min(max(lead, -cap), cap)
-            self.budget[a] = budget - max(lead - max(prev, 0.0), min(prev, 0.0) - lead, 0.0)
+            cap = self.margin[a] + self.gap_per_n[a] * abs(follower.f[a])
+            cap = cap if cap < self.lead_max else self.lead_max   # min(lead_max, cap)
+            prev_lo = 0.0 if 0.0 < prev else prev          # min(prev, 0.0)
+            prev_hi = 0.0 if 0.0 > prev else prev          # max(prev, 0.0)
+            lead = _bound(want, prev_lo - budget, prev_hi + budget)
+            lead = _bound(lead, -cap, cap)
+            grown = lead - prev_hi                         # max(lead - prev_hi, prev_lo - lead, 0.0)
+            if prev_lo - lead > grown:
+                grown = prev_lo - lead
+            if 0.0 > grown:
+                grown = 0.0
+            self.budget[a] = budget - grown
             if abs(lead - want) > 1e-9:
                 what.append(f"x[{a}] lead {want * 1e3:.1f} -> {lead * 1e3:.1f} mm")
             self.lead[a] = lead
             out[a] = follower.x[a] + lead
-            v = min(max(z[2 + a], -self.v_max[a]), self.v_max[a])
+            v = _bound(z[2 + a], -self.v_max[a], self.v_max[a])
             if v != z[2 + a]:
                 what.append(f"dx[{a}] {z[2 + a] * 1e3:.1f} -> {v * 1e3:.1f} mm/s")
             out[2 + a] = v
             imbalance = z[4 + a] + follower.f[a]
-            held = min(max(imbalance, -self.f_lead[a]), self.f_lead[a])
+            held = _bound(imbalance, -self.f_lead[a], self.f_lead[a])
             if held != imbalance:
                 what.append(f"F_l[{a}] + F_f[{a}] {imbalance:.2f} -> {held:.2f} N")
             out[4 + a] = held - follower.f[a]
