@@ -98,6 +98,15 @@ def _bound(v: float, lo: float, hi: float) -> float:
     return hi if hi < v else v
 
 
+def _describe(kind: str, a: int, before: float, after: float) -> str:
+    """One change of ReferenceBound's, as its ``what`` says it."""
+    if kind == "x":
+        return f"x[{a}] lead {before * 1e3:.1f} -> {after * 1e3:.1f} mm"
+    if kind == "dx":
+        return f"dx[{a}] {before * 1e3:.1f} -> {after * 1e3:.1f} mm/s"
+    return f"F_l[{a}] + F_f[{a}] {before:.2f} -> {after:.2f} N"
+
+
 def _finite(values: Sequence[float]) -> bool:
     # A sum is non-finite when any term is (NaN and inf propagate; +inf + -inf
     # is NaN) or when the terms are astronomically large, which no limit allows
@@ -260,7 +269,10 @@ class ReferenceBound:
         self.lead = [0.0, 0.0]        # the bounded lead of the last cycle
         self.budget = [0.0, 0.0]      # how far the lead may still grow now (metres)
         self.limited = False          # whether the last cycle changed the reference
-        self.what = ""
+        # what the last cycle changed, as (kind, axis, before, after): formatted
+        # only when read (``what``, once a second at most) while a policy's
+        # reference may be bounded on nearly every cycle
+        self._what: list[tuple[str, int, float, float]] = []
 
     def reset(self) -> None:
         """The reference starts at the follower (a segment's start, after a hold),
@@ -273,7 +285,7 @@ class ReferenceBound:
             self.limited = False
             return tuple(z)
         out = list(z)
-        what = []
+        what: list[tuple[str, int, float, float]] = []
         # min/max spelled out as in _clamp (the same comparisons in the same order)
         for a in (0, 1):
             budget = self.budget[a] + self.rate[a] * dt
@@ -294,18 +306,23 @@ class ReferenceBound:
                 grown = 0.0
             self.budget[a] = budget - grown
             if abs(lead - want) > 1e-9:
-                what.append(f"x[{a}] lead {want * 1e3:.1f} -> {lead * 1e3:.1f} mm")
+                what.append(("x", a, want, lead))
             self.lead[a] = lead
             out[a] = follower.x[a] + lead
             v = _bound(z[2 + a], -self.v_max[a], self.v_max[a])
             if v != z[2 + a]:
-                what.append(f"dx[{a}] {z[2 + a] * 1e3:.1f} -> {v * 1e3:.1f} mm/s")
+                what.append(("dx", a, z[2 + a], v))
             out[2 + a] = v
             imbalance = z[4 + a] + follower.f[a]
             held = _bound(imbalance, -self.f_lead[a], self.f_lead[a])
             if held != imbalance:
-                what.append(f"F_l[{a}] + F_f[{a}] {imbalance:.2f} -> {held:.2f} N")
+                what.append(("f", a, imbalance, held))
             out[4 + a] = held - follower.f[a]
         self.limited = bool(what)
-        self.what = "; ".join(what)
+        self._what = what
         return tuple(out)
+
+    @property
+    def what(self) -> str:
+        """How the last cycle's reference was bounded ("" when it was not)."""
+        return "; ".join(_describe(*change) for change in self._what)
