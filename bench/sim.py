@@ -115,10 +115,13 @@ POLICY_SEGMENT = {**SEGMENT, "method": "policy"}
 
 def constant_force_policy(path: str, hidden: int = 512, layers: int = 4, seed: int = 0) -> str:
     """A checkpoint with the paper's 4 x 512 LSTM whose head is zeroed: the
-    leader estimate is the follower's motion with a constant hand force
-    (F_N 6 N, F_T 3 N), so that a policy segment on WP-S1 grinds to its
-    plane while every policy tick costs the full LSTM step of a trained
-    policy of that size (the figure is the cell's cost, not a policy's skill)."""
+    leader estimate is the follower's motion along the normal, ahead of it by
+    the gap that presses with 6 N, with a constant hand force, its Z held where the cell starts
+    (as a hand holds against the belt's drag; copying the follower's Z puts
+    nothing against it and the segment never ends, tests/test_lcfa_eval.py),
+    so that a policy segment on WP-S1 grinds to its plane while every policy
+    tick costs the full LSTM step of a trained policy of that size (the
+    figure is the cell's cost, not a policy's skill)."""
     import torch
     from decompgrind.services.lcfa import model
     torch.manual_seed(seed)
@@ -126,10 +129,15 @@ def constant_force_policy(path: str, hidden: int = 512, layers: int = 4, seed: i
     with torch.no_grad():
         net.head.weight.zero_()
         net.head.bias.zero_()
+    from decompgrind.services.controller import law
+    from decompgrind.services.controller.settings import DEFAULTS as CTL
+    # z_l = (x_f + the static gap that presses with 6 N, Z 0, dx_f, 0, 6 N, -F_T): what
+    # tests/test_lcfa_eval.py's good policy is, with the paper's LSTM behind it
+    gap = law.static_gap(law.Gains.from_settings(CTL), 6.0)
     norm = model.Normalization(in_mean=np.array([-0.01, 0, 1e-3, 0, -8, 4]),
                                in_std=np.array([0.01, 1e-3, 1e-3, 1e-3, 2, 1]),
-                               out_mean=np.array([0, 0, 0, 0, 6.0, -3.0]), out_std=np.ones(6), zl_std=np.ones(6),
-                               skip=np.array([1.0, 1.0, 1.0, 1.0, 0.0, 0.0]))
+                               out_mean=np.array([gap, 0, 0, 0, 6.0, 0.0]), out_std=np.ones(6), zl_std=np.ones(6),
+                               skip=np.array([1.0, 0.0, 1.0, 0.0, 0.0, -1.0]))
     model.save_checkpoint(path, net, norm, np.full(6, -100.0), np.full(6, 100.0), {"decimation": 50}, [])
     return path
 
@@ -190,6 +198,18 @@ def inprocess_segment(request: dict = SPEED_SEGMENT, model: str | None = None) -
         engine.close()
 
 
+def median_of(repeats: int, run, *args) -> dict:
+    """The run with the median wall-clock factor of ``repeats`` runs, with
+    every run's factors beside it (a short segment on a shared VM varies)."""
+    runs = sorted((run(*args) for _ in range(max(1, repeats))), key=lambda r: r["realtime_factor"])
+    out = dict(runs[len(runs) // 2])
+    out["runs_realtime_factor"] = [r["realtime_factor"] for r in runs]
+    out["runs_cpu_realtime_factor"] = sorted(r.get("cpu_realtime_factor", math.nan) for r in runs)
+    if any(r["reason"] != runs[0]["reason"] or r["ticks"] != runs[0]["ticks"] for r in runs):
+        raise RuntimeError("the same segment ended differently between runs: " + str([(r["reason"], r["ticks"]) for r in runs]))
+    return out
+
+
 def lockstep_with_player(ticks: int) -> dict:
     from decompgrind.services.launcher.procset import ProcessSet
     with ProcessSet(["simhw"], clock="lockstep") as cell:
@@ -205,6 +225,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--scale", type=float, default=1.0, help="scale the step scenarios' length")
     parser.add_argument("--ticks", type=int, default=5000, help="lockstep ticks with the player")
     parser.add_argument("--no-bus", action="store_true", help="skip the lockstep runs over Zenoh")
+    parser.add_argument("--repeats", type=int, default=5, help="in-process segments per figure (the median is kept)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
 
@@ -230,8 +251,9 @@ def main(argv: list[str] | None = None) -> int:
         policy = constant_force_policy(f"{tmp}/lcfa-4x512-constant-force.pt")
         # side by side in one run: each segment on the in-process engine, then over Zenoh
         small = constant_force_policy(f"{tmp}/lcfa-2x64-constant-force.pt", hidden=64, layers=2)
-        local = {"policy": inprocess_segment(POLICY_SEGMENT, policy), "speed": inprocess_segment(SPEED_SEGMENT),
-                 "policy_2x64": inprocess_segment(POLICY_SEGMENT, small)}
+        local = {"policy": median_of(args.repeats, inprocess_segment, POLICY_SEGMENT, policy),
+                 "speed": median_of(args.repeats, inprocess_segment, SPEED_SEGMENT),
+                 "policy_2x64": median_of(args.repeats, inprocess_segment, POLICY_SEGMENT, small)}
         result.update({"inprocess_realtime_factor": local["policy"]["realtime_factor"],
                        "inprocess_cpu_realtime_factor": local["policy"]["cpu_realtime_factor"],
                        "inprocess_speed_realtime_factor": local["speed"]["realtime_factor"],
