@@ -143,28 +143,70 @@ def test_resume_refuses_other_settings(recordings, tmp_path):
     assert train.main(base + ["--resume"]) == 2
 
 
-def test_several_initialisations_keep_the_lowest_validation_loss(recordings, tmp_path):
-    """--inits N trains N initialisations on the seed's split and keeps the
-    one with the lowest validation loss; each is the run its own seed gives."""
-    def run(out, *extra):
-        buf = io.StringIO()
-        with contextlib.redirect_stdout(buf):
-            code = train.main(["--recordings", str(recordings[0].parent / "*.mcap"), "--out", str(out),
-                               "--hidden", "8", "--layers", "1", "--window", "10", "--epochs", "6", "--phases", "2",
-                               "--device", "cpu", "--threads", "1", "--json", "--quiet", "--no-eval", *extra])
-        assert code == 0
-        return json.loads(buf.getvalue())
-    three = run(tmp_path / "three.pt", "--inits", "3")
-    inits = three["initialisations"]
-    assert [i["seed"] for i in inits] == [0, train.init_seed(0, 1), train.init_seed(0, 2)]
-    losses = [i["val_loss"] for i in inits]
-    assert len(set(losses)) == 3                       # other weights, other losses
-    assert three["val_loss"] == min(losses) and three["kept_initialisation"] == losses.index(min(losses))
-    # the first initialisation is the one-initialisation run of the same seed
-    one = run(tmp_path / "one.pt")
-    assert one["val_loss"] == pytest.approx(losses[0], rel=1e-12) and "initialisations" not in one
-    assert model.load_checkpoint(tmp_path / "three.pt").settings["inits"] == 3
-    assert "inits" not in model.load_checkpoint(tmp_path / "one.pt").settings
-    with contextlib.redirect_stderr(io.StringIO()):
-        assert train.main(["--recordings", str(recordings[0].parent / "*.mcap"), "--out", str(tmp_path / "x.pt"),
-                           "--inits", "2", "--resume", "--quiet", "--no-eval"]) == 2
+def test_a_further_initialisation_only_when_no_checkpoint_passes_and_reproduces(recordings, tmp_path):
+    """train_and_select trains initialisation after initialisation (same
+    split, another seed) until a checkpoint passes the closed-loop check and
+    reproduces the demonstrated F_T; the verdicts here are given, the
+    training and the files real."""
+    from pathlib import Path
+    ds = build_dataset(recordings, decimation=50, phases=1, seed=0)
+    arch = model.Architecture(hidden=8, layers=1)
+    tcfg = train.TrainConfig(window=10, epochs=3, patience=3, seed=0, device="cpu")
+    trained_seeds: list[int] = []
+
+    def train_fn(cfg, i):
+        trained_seeds.append(cfg.seed)
+        return train.train_policy(ds, arch, cfg)
+
+    def verdicts(pattern):
+        judged: list[str] = []
+
+        def judge_fn(cands):
+            out = []
+            for label, path in cands:
+                judged.append(label)
+                passed, reproduces = pattern(label)
+                out.append((label, path, {"passed": passed, "reproduces_demonstrations": {
+                    "holds": reproduces, "tolerance_n": 1.0, "parts": {}}, "summary": "", "runs": 1, "failed": 0}))
+                if passed and reproduces:
+                    break
+            return out
+        return judge_fn, judged
+
+    def run(pattern, inits=3):
+        trained_seeds.clear()
+        out = tmp_path / f"m{len(list(tmp_path.iterdir()))}.pt"
+        judge_fn, judged = verdicts(pattern)
+        result, ev, log, code = train.train_and_select(ds, arch, tcfg, inits, out, {"decimation": 50}, lambda r: {},
+                                                       train_fn, judge_fn, lambda text: None)
+        left = sorted(p.name for p in Path(out.parent).glob(out.stem + ".init*"))
+        return result, ev, log, code, judged, out, left
+
+    # the first initialisation's checkpoints fail, the second's best passes and reproduces
+    second = lambda label: label == "best validation loss, initialisation 2"
+    result, ev, log, code, judged, out, left = run(lambda label: (second(label), second(label)))
+    assert code == 0 and trained_seeds == [0, train.init_seed(0, 1)] and len(log) == 2
+    assert judged[-1] == "best validation loss, initialisation 2" and out.exists() and not left
+    assert result.val_loss == log[1]["val_loss"]
+    # nothing passes: all three initialisations, the first kept and marked failed (exit 3)
+    result, ev, log, code, judged, out, left = run(lambda label: (False, False))
+    assert code == 3 and len(trained_seeds) == 3 and judged[0] == "best validation loss" and not left
+    # passes but never reproduces: all three, the first that passes kept (exit 0)
+    result, ev, log, code, judged, out, left = run(lambda label: (label.endswith("initialisation 3"), False))
+    assert code == 0 and len(trained_seeds) == 3 and ev["passed"] and result.val_loss == log[2]["val_loss"]
+    # no judge (--no-eval): one initialisation, whatever --inits says
+    trained_seeds.clear()
+    _r, ev, log, code = train.train_and_select(ds, arch, tcfg, 3, tmp_path / "plain.pt", {}, lambda r: {},
+                                               train_fn, None, lambda text: None)
+    assert ev is None and code == 0 and trained_seeds == [0]
+
+
+def test_reproduces_demonstrations_is_judged_on_the_training_parts_only():
+    from decompgrind.services.lcfa.evaluate import reproduces_demonstrations
+    rows = [{"workpiece": "WP-T1", "ft_mean": 3.0}, {"workpiece": "WP-T2", "ft_mean": 4.4},
+            {"workpiece": "WP-S5", "ft_mean": 9.0}]
+    shown = {"WP-T1": 3.5, "WP-T2": 3.5}
+    got = reproduces_demonstrations({"rows": rows}, shown)
+    assert got["holds"] and set(got["parts"]) == {"WP-T1", "WP-T2"}      # WP-S5's 9 N does not count
+    assert not reproduces_demonstrations({"rows": rows}, {**shown, "WP-T2": 3.3})["holds"]   # 1.1 N off
+    assert not reproduces_demonstrations({"rows": rows[2:]}, shown)["holds"]                # no training part run

@@ -177,6 +177,25 @@ def training_parts(recordings: list[dict]) -> list[str]:
     return sorted(parts)
 
 
+DEMO_FT_TOLERANCE_N = 1.0    # the issue's and the paper's "F_T held within 1 N"
+
+
+def reproduces_demonstrations(evaluation: dict, demonstrated: dict[str, float],
+                              tolerance_n: float = DEMO_FT_TOLERANCE_N) -> dict:
+    """Whether the policy grinds each part it was shown with the F_T it was
+    shown there (its mean within ``tolerance_n`` of the demonstrations' on
+    that part). Judged on the training parts only, so that no part a result
+    is reported on (WP-S1..S5, RQ2) selects the policy."""
+    by: dict[str, list[float]] = {}
+    for r in evaluation.get("rows", []):
+        if r["workpiece"] in demonstrated:
+            by.setdefault(r["workpiece"], []).append(r["ft_mean"])
+    parts = {w: {"ft_mean": float(np.mean(v)), "demonstrated": demonstrated[w],
+                 "within": abs(float(np.mean(v)) - demonstrated[w]) <= tolerance_n} for w, v in sorted(by.items())}
+    return {"holds": bool(parts) and all(p["within"] for p in parts.values()), "tolerance_n": tolerance_n,
+            "parts": parts}
+
+
 def describe_failure(model: str | Path, evaluation: dict) -> str:
     return (f"{model}: policy {evaluation.get('model_id')} failed its closed-loop evaluation "
             f"({evaluation.get('failed')} of {evaluation.get('runs')} runs: {evaluation.get('summary')})")

@@ -283,52 +283,114 @@ def init_seed(seed: int, i: int) -> int:
     return seed + 1_000_003 * i
 
 
-def select_by_closed_loop(out_path: Path, result: TrainResult, ds: Dataset, settings_used: dict, training: dict,
-                          workpieces: str | None, quiet: bool, engine: str = "bus") -> tuple[dict | None, str, int]:
-    """Judge the best-validation checkpoint in closed loop, and the last
-    epoch's weights when it fails; keep the first that passes (validation
-    loss does not predict closed-loop behaviour, docs/lcfa.md). Returns the
-    evaluation kept, the model id at --out, and the exit code (3: none passed)."""
-    from .evaluate import WP_S, describe_failure, evaluate, training_parts
-    from .model import load_checkpoint, store_evaluation
-    from decompgrind.services.sequencer.runner import RunFailed
-    parts = workpieces.split(",") if workpieces else training_parts(ds.recordings) + list(WP_S)
-    say = (lambda text: None) if quiet else (lambda text: print(text, file=sys.stderr, flush=True))
-    candidates = [("best validation loss", out_path)]
+def candidates_of(out_path: Path, result: TrainResult, ds: Dataset, settings_used: dict, training: dict,
+                  init: int) -> list[tuple[str, Path]]:
+    """One initialisation's checkpoints to judge in closed loop: its best
+    validation loss, then its last epoch's weights (when they differ), each
+    in a file of its own beside --out."""
+    stem = f"{out_path.stem}.init{init}"
+    suffix = f", initialisation {init + 1}" if init else ""
+    best = out_path.with_name(stem + ".best.pt")
+    save_checkpoint(best, result.net, ds.norm, ds.output_lo, ds.output_hi, settings_used, ds.recordings, training)
+    out = [("best validation loss" + suffix, best)]
     if result.last_state is not None and result.epochs_run != result.best_epoch:
-        last = out_path.with_name(out_path.stem + ".last.pt")
         net = LCFANet(result.net.arch)
         net.load_state_dict(result.last_state)
+        last = out_path.with_name(stem + ".last.pt")
         save_checkpoint(last, net, ds.norm, ds.output_lo, ds.output_hi, settings_used, ds.recordings,
                         {**training, "epoch": result.epochs_run, "val_loss": result.history[-1]["val_loss"]})
-        candidates.append((f"last epoch ({result.epochs_run})", last))
+        out.append((f"last epoch ({result.epochs_run}){suffix}", last))
+    return out
+
+
+def judge(candidates: list[tuple[str, Path]], parts: list[str], demonstrated: dict[str, float], engine: str,
+          say: Callable[[str], None]) -> list[tuple[str, Path, dict]]:
+    """Each candidate's closed-loop evaluation, in order, until one passes
+    (reaches the plane, in contact, under the limit on every part) and
+    grinds the parts it was shown with the F_T it was shown there."""
+    from .evaluate import evaluate, reproduces_demonstrations
+    from .model import store_evaluation
     tried = []
     for label, path in candidates:
         say(f"closed-loop evaluation of the {label} checkpoint on {', '.join(parts)} ...")
-        try:
-            evaluation = evaluate(path, parts, [0], engine=engine, say=say)
-        except RunFailed as exc:
-            print(f"decompgrind train: the closed-loop evaluation could not run: {exc}", file=sys.stderr)
-            return None, load_checkpoint(out_path).model_id, 1
+        evaluation = evaluate(path, parts, [0], engine=engine, say=say)
         evaluation["candidate"] = label
+        evaluation["reproduces_demonstrations"] = reproduces_demonstrations(evaluation, demonstrated)
         store_evaluation(path, evaluation)
         tried.append((label, path, evaluation))
-        if evaluation["passed"]:
+        if evaluation["passed"] and evaluation["reproduces_demonstrations"]["holds"]:
             break
-    label, path, evaluation = tried[-1]
-    if path != out_path:
-        path.replace(out_path) if evaluation["passed"] else path.unlink()
-    for _label, other in candidates:      # a candidate never tried (the first passed) is not kept either
-        if other != out_path:
-            other.unlink(missing_ok=True)
+    return tried
+
+
+def choose(tried: list[tuple[str, Path, dict]]) -> tuple[str, Path, dict]:
+    """The first candidate that passes and reproduces the demonstrations;
+    else the first that passes; else the first (marked failed)."""
+    for want in (lambda e: e["passed"] and e["reproduces_demonstrations"]["holds"], lambda e: e["passed"]):
+        for item in tried:
+            if want(item[2]):
+                return item
+    return tried[0]
+
+
+def train_and_select(ds: Dataset, arch: Architecture, tcfg: TrainConfig, inits: int, out_path: Path,
+                     settings_used: dict, training_of: Callable[[TrainResult], dict],
+                     train_fn: Callable[[TrainConfig, int], TrainResult],
+                     judge_fn: Callable[[list[tuple[str, Path]]], list[tuple[str, Path, dict]]] | None,
+                     say: Callable[[str], None]) -> tuple[TrainResult, dict | None, list[dict], int]:
+    """Train initialisation after initialisation of the seed (same split)
+    until one gives a checkpoint that passes the closed-loop check and
+    reproduces the demonstrations (``judge_fn``; at most ``inits``), keep
+    the chosen one at ``out_path``. Without a judge (``--no-eval``) there is
+    no failure to restart on: the first initialisation is kept. Returns the
+    kept result, its evaluation, what each initialisation gave, and the
+    exit code (3: no checkpoint passed)."""
+    from .model import load_checkpoint
+    tried: list[tuple[str, Path, dict]] = []
+    results: list[TrainResult] = []
+    kept_of: dict[Path, TrainResult] = {}
+    log = []
+    for i in range(inits if judge_fn is not None else 1):
+        cfg_i = tcfg if i == 0 else replace(tcfg, seed=init_seed(tcfg.seed, i))
+        if i:
+            say(f"no checkpoint so far passes and reproduces the demonstrations: initialisation {i + 1} of {inits} "
+                f"(seed {cfg_i.seed})")
+        result = train_fn(cfg_i, i)
+        results.append(result)
+        entry = {"seed": cfg_i.seed, "val_loss": result.val_loss, "best_epoch": result.best_epoch,
+                 "epochs_run": result.epochs_run}
+        log.append(entry)
+        if judge_fn is None:
+            break
+        cands = candidates_of(out_path, result, ds, settings_used, training_of(result), i)
+        for _label, path in cands:
+            kept_of[path] = result
+        now = judge_fn(cands)
+        tried += now
+        entry["candidates"] = [{"candidate": lb, "passed": ev["passed"],
+                                "reproduces_demonstrations": ev["reproduces_demonstrations"]["holds"]}
+                               for lb, _p, ev in now]
+        if any(ev["passed"] and ev["reproduces_demonstrations"]["holds"] for _l, _p, ev in now):
+            break
+    if judge_fn is None:
+        return results[0], None, log, 0
+    label, path, evaluation = choose(tried)
+    path.replace(out_path)
+    for _label, other, _ev in tried:
+        other.unlink(missing_ok=True)
+    for other in kept_of:
+        other.unlink(missing_ok=True)
+    result = kept_of[path]
     if not evaluation["passed"]:
-        label, path, evaluation = tried[0]
-        print("decompgrind train: no checkpoint passed the closed-loop evaluation; "
-              + "; ".join(f"{lb}: {describe_failure(out_path, ev)}" for lb, _p, ev in tried)
-              + f". {out_path} keeps the best-validation checkpoint, marked failed (grind refuses it without --force)",
-              file=sys.stderr)
-        return evaluation, load_checkpoint(out_path).model_id, 3
-    return evaluation, load_checkpoint(out_path).model_id, 0
+        return result, evaluation, log, 3
+    if not evaluation["reproduces_demonstrations"]["holds"]:
+        say(f"decompgrind train: no checkpoint of {len(results)} initialisation(s) grinds the training parts with "
+            f"the demonstrated F_T (within {evaluation['reproduces_demonstrations']['tolerance_n']} N): "
+            + "; ".join(f"{w} {p['ft_mean']:.2f} N against {p['demonstrated']:.2f} N"
+                        for w, p in evaluation["reproduces_demonstrations"]["parts"].items())
+            + f"; kept the {label} checkpoint, which passes the closed-loop check")
+    load_checkpoint(out_path)
+    return result, evaluation, log, 0
 
 
 def _plain_rng_state(state: dict) -> dict:
@@ -384,6 +446,8 @@ def run(args: argparse.Namespace) -> int:
     if inits < 1 or inits > 16:
         print(f"decompgrind train: --inits {inits}: between 1 and 16", file=sys.stderr)
         return 2
+    if args.no_eval:        # no closed-loop verdict to restart on
+        inits = 1
     if inits > 1 and args.resume:
         print("decompgrind train: --resume goes on with one initialisation's state: use it without --inits",
               file=sys.stderr)
@@ -445,39 +509,52 @@ def run(args: argparse.Namespace) -> int:
         if inits == 1:
             _save_state(state_path, {**snap.state, "identity": identity})
 
-    # Initialisation i > 0 draws its weights and batches from another seed;
-    # the split stays the seed's, so their validation losses compare.
-    results = []
-    for i in range(inits):
-        cfg_i = tcfg if i == 0 else replace(tcfg, seed=init_seed(tcfg.seed, i))
-        if inits > 1 and not args.quiet:
-            print(f"initialisation {i + 1} of {inits} (seed {cfg_i.seed})", file=sys.stderr)
-        results.append(train_policy(ds, arch, cfg_i, None if args.quiet else _progress_printer(), on_epoch,
-                                    resume if i == 0 else None))
-    result = min(results, key=lambda r: r.val_loss)
-    training = {"val_loss": result.val_loss, "train_loss": result.train_loss, "best_epoch": result.best_epoch,
+    from .evaluate import WP_S, demonstration_forces, describe_failure, training_parts
+    from .model import load_checkpoint
+    demonstrations = demonstration_forces(ds.recordings)
+
+    def training_of(result: TrainResult) -> dict:
+        return {"val_loss": result.val_loss, "train_loss": result.train_loss, "best_epoch": result.best_epoch,
                 "epochs_run": result.epochs_run, "stopped_early": result.stopped_early, "seconds": result.seconds,
                 "baseline_mean_loss": result.baselines["mean"], "baseline_mirror_loss": result.baselines["mirror"],
                 "baseline_skip_loss": result.baselines["skip"],
                 "val_rmse": result.val_rmse, "val_loss_per_number": result.val_loss_per_number,
-                "skip": [float(v) for v in ds.norm.skip], "held_out": bool(ds.val), **info}
-    if inits > 1:
-        training["initialisations"] = [{"seed": tcfg.seed if i == 0 else init_seed(tcfg.seed, i),
-                                        "val_loss": r.val_loss, "best_epoch": r.best_epoch,
-                                        "epochs_run": r.epochs_run} for i, r in enumerate(results)]
-        training["kept_initialisation"] = results.index(result)
-    from .evaluate import demonstration_forces
-    training["demonstrations"] = demonstration_forces(ds.recordings)
-    model_id = save_checkpoint(out_path, result.net, ds.norm, ds.output_lo, ds.output_hi, settings_used,
-                               ds.recordings, training)
-    evaluation = None
+                "skip": [float(v) for v in ds.norm.skip], "held_out": bool(ds.val), **info,
+                "demonstrations": demonstrations}
+
+    # Initialisation i > 0 draws its weights and batches from another seed;
+    # the split stays the seed's, so their validation losses compare.
+    def train_fn(cfg_i: TrainConfig, i: int) -> TrainResult:
+        return train_policy(ds, arch, cfg_i, None if args.quiet else _progress_printer(), on_epoch,
+                            resume if i == 0 else None)
+
+    say = (lambda text: None) if args.quiet else (lambda text: print(text, file=sys.stderr, flush=True))
+    warn = lambda text: print(text, file=sys.stderr, flush=True)
+    judge_fn = None
     if not args.no_eval:
-        evaluation, model_id, code = select_by_closed_loop(out_path, result, ds, settings_used, training,
-                                                            args.eval_workpieces, args.quiet, args.eval_engine)
-        if code == 1:
-            return code
+        parts = (args.eval_workpieces.split(",") if args.eval_workpieces
+                 else training_parts(ds.recordings) + list(WP_S))
+        shown = (demonstrations or {}).get("ft_mean_per_workpiece", {})
+        judge_fn = lambda cands: judge(cands, parts, shown, args.eval_engine, say)
+    from decompgrind.services.sequencer.runner import RunFailed
+    try:
+        result, evaluation, log, code = train_and_select(ds, arch, tcfg, inits, out_path, settings_used, training_of,
+                                                         train_fn, judge_fn, warn)
+    except RunFailed as exc:
+        print(f"decompgrind train: the closed-loop evaluation could not run: {exc}", file=sys.stderr)
+        return 1
+    training = training_of(result)
+    if inits > 1:
+        training["initialisations"] = log
+    if evaluation is None:
+        model_id = save_checkpoint(out_path, result.net, ds.norm, ds.output_lo, ds.output_hi, settings_used,
+                                   ds.recordings, training)
     else:
-        code = 0
+        model_id = load_checkpoint(out_path).model_id
+        if code == 3:
+            print("decompgrind train: no checkpoint passed the closed-loop evaluation; "
+                  + describe_failure(out_path, evaluation)
+                  + f". {out_path} keeps it, marked failed (grind refuses it without --force)", file=sys.stderr)
     state_path.unlink(missing_ok=True)     # finished: nothing to resume
     out = {"model_id": model_id, "out": str(args.out), "architecture": asdict(arch), **training,
            "evaluation": None if evaluation is None else {k: evaluation[k] for k in ("passed", "summary", "runs",

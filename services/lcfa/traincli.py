@@ -22,9 +22,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--patience", type=int, help="early stopping: epochs without improvement")
     parser.add_argument("--device", help="auto | cpu | cuda")
     parser.add_argument("--seed", type=int)
-    parser.add_argument("--inits", type=int, default=1,
-                        help="train this many initialisations of the seed on the same split, keep the one with the "
-                             "lowest validation loss (default 1; docs/lcfa.md, 'Reliability')")
+    parser.add_argument("--inits", type=int, default=3,
+                        help="at most this many initialisations of the seed (same split): a further one is trained "
+                             "only when no checkpoint of the earlier ones passes the closed-loop check and grinds the "
+                             "training parts with the demonstrated F_T (default 3; 1 with --no-eval; docs/lcfa.md, "
+                             "'Reliability')")
     parser.add_argument("--threads", type=int, help="torch threads (0: torch's default)")
     parser.add_argument("--shift-mm", type=float, help="random normal-position offset per training sequence")
     parser.add_argument("--input-noise", type=float, help="input noise in units of each input's spread")

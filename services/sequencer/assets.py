@@ -90,9 +90,14 @@ SOURCES: dict[str, list[tuple[str, str]]] = {
 # WP-T's 0.15) and that is not the 40-epoch cap: it stops early (best
 # epoch 27 of 37; docs/results.md, RQ4).
 SET_TRAINING: dict[str, list[str]] = {
+    # the policies Proposed runs: judged in closed loop, restarted from another
+    # initialisation when no checkpoint reproduces the demonstrations (train --inits)
+    # (RQ4's Training WP-E the same way, on its own training part, so that
+    # neither side of RQ4 gets a selection the other has not)
+    "wp-t": ["--inits", "3"],
     "wp-e1": ["--phases", "1", "--demonstrated-only"],
     "wp-e-all": ["--phases", "1", "--demonstrated-only"],
-    "wp-e1-gcsp": ["--demonstrated-only"],
+    "wp-e1-gcsp": ["--demonstrated-only", "--inits", "3", "--eval-workpieces", "WP-E1"],
 }
 
 
@@ -279,7 +284,9 @@ class Assets:
         if resume_file(path).exists() and not retrain:
             cmd.append("--resume")   # an interrupted training of this very policy goes on where it stopped
         if training_set != "wp-t" and "--eval-workpieces" not in cmd:
-            cmd += ["--no-eval"]     # the closed-loop check is RQ2's single-plane protocol: the WP-T policy's job
+            # the closed-loop check is the single-plane protocol of the policies
+            # Proposed runs; BCIL's whole-workpiece policies are not judged by it
+            cmd += ["--no-eval"]
         else:
             cmd += ["--eval-engine", self.engine]   # where it is judged; not part of the provenance (same figures)
         for f in files:
