@@ -49,6 +49,9 @@ def seed_row(seed: int, model: Path | None, info: dict, evaluation: dict | None)
                                                                    "contact_ratio", "passed")}
         row["adaptation"] = evaluation.get("adaptation", {}).get("holds", False)
         row["ft_target"] = evaluation.get("ft_target")
+        row["kept"] = evaluation.get("candidate")
+        row["reproduces"] = (evaluation.get("reproduces_demonstrations") or {}).get("holds")
+    row["initialisations"] = len(info.get("initialisations") or [None])
     return row
 
 
@@ -60,13 +63,15 @@ def table(rows: list[dict], command: str) -> str:
         mark = "" if p["passed"] else f" **{p['end'] if p['end'] != 'surface_reached' else 'fail'}**"
         return f"{p['ft_mean']:.2f} ({p['fn_mean']:.2f}){mark}"
     lines = [f"`{command}`", "",
-             "| train seed | passes | " + " | ".join(f"{w} F_T (F_N) N" for w in WP_S) + " | adapts | val loss | epoch |",
-             "|---|---|" + "---|" * len(WP_S) + "---|---|---|"]
+             "| train seed | passes | " + " | ".join(f"{w} F_T (F_N) N" for w in WP_S)
+             + " | adapts | val loss | epoch | kept (initialisations trained) |",
+             "|---|---|" + "---|" * len(WP_S) + "---|---|---|---|"]
     for r in rows:
         vl = r.get("val_loss")
         lines.append(f"| {r['seed']} | {'yes' if r['passed'] else 'no'} | " + " | ".join(cell(r, w) for w in WP_S)
                      + f" | {'yes' if r.get('adaptation') else 'no'} | "
-                     + ("" if vl is None else f"{vl:.3f}") + f" | {r.get('best_epoch') or ''} |")
+                     + ("" if vl is None else f"{vl:.3f}") + f" | {r.get('best_epoch') or ''} | "
+                     + f"{r.get('kept') or ''} ({r.get('initialisations', 1)}) |")
     passed = [r for r in rows if r["passed"]]
     adapts = [r for r in passed if r.get("adaptation")]
     target = next((r.get("ft_target") for r in rows if r.get("ft_target")), None)
