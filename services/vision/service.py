@@ -135,6 +135,8 @@ class Vision:
                     self.rejected += 1
                     log.warning("view %d: registration rejected (%s); %s", i, r["reason"],
                                 "left out" if self.registration.drop_rejected else
+                                f"placed by the sensor correction {fused.correction.views} accepted views measured"
+                                if r.get("placed_by") == "correction" else
                                 f"kept at its reported pose, corrected as {correction.views} views of this episode measured"
                                 if correction.views else "kept at its reported pose")
             if len(fused.points) == 0:
