@@ -30,7 +30,7 @@ def test_provenance_names_the_set_recipe_settings_and_each_recording_by_content(
     files = lay_out_demonstrations(tmp_path)
     assets = Assets(tmp_path, train_args=["--epochs", "3"])
     prov = assets.provenance("wp-t")
-    assert prov["set"] == "wp-t" and prov["recipe"] == ["--epochs", "3"]
+    assert prov["set"] == "wp-t" and prov["recipe"] == ["--epochs", "3", "--inits", "3"]    # the set's own part last
     lc = settings_mod.load("lcfa", None, [])["lcfa"]
     assert prov["settings"] == {k: lc[k] for k in ("hidden", "layers", "window", "decimation", "train")}
     assert prov["recordings"] == sorted(hashlib.sha256(f.read_bytes()).hexdigest() for f in files)
