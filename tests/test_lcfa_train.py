@@ -210,3 +210,8 @@ def test_reproduces_demonstrations_is_judged_on_the_training_parts_only():
     assert got["holds"] and set(got["parts"]) == {"WP-T1", "WP-T2"}      # WP-S5's 9 N does not count
     assert not reproduces_demonstrations({"rows": rows}, {**shown, "WP-T2": 3.3})["holds"]   # 1.1 N off
     assert not reproduces_demonstrations({"rows": rows[2:]}, shown)["holds"]                # no training part run
+    # with the demonstrated F_N: one F_N held on both parts fails on the one shown another
+    rows = [{**rows[0], "fn_mean": 5.0}, {**rows[1], "fn_mean": 5.0}]
+    assert reproduces_demonstrations({"rows": rows}, shown, {"WP-T1": 5.5, "WP-T2": 5.2})["holds"]
+    got = reproduces_demonstrations({"rows": rows}, shown, {"WP-T1": 7.4, "WP-T2": 5.3})
+    assert not got["holds"] and not got["parts"]["WP-T1"]["within"] and got["parts"]["WP-T2"]["within"]

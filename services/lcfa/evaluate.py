@@ -55,6 +55,7 @@ def demonstration_forces(recordings: list[dict]) -> dict | None:
     from .dataset import DatasetError, read_recording
     ft, fn, n = 0.0, 0.0, 0
     per_workpiece: dict[str, list[float]] = {}
+    fn_per_workpiece: dict[str, list[float]] = {}
     for rec in recordings:
         try:
             episodes = read_recording(rec["path"], demonstrated_only=True).episodes
@@ -70,10 +71,12 @@ def demonstration_forces(recordings: list[dict]) -> dict | None:
                 fn += float(-z[contact, 4].sum())
                 n += int(contact.sum())
                 per_workpiece.setdefault(ep.workpiece, []).append(float(np.abs(z[contact, 5]).mean()))
+                fn_per_workpiece.setdefault(ep.workpiece, []).append(float(-z[contact, 4].mean()))
     if not n:
         return None
     return {"ft_mean": ft / n, "fn_mean": fn / n, "contact_s": n / 1000.0,
-            "ft_mean_per_workpiece": {w: float(np.mean(v)) for w, v in sorted(per_workpiece.items())}}
+            "ft_mean_per_workpiece": {w: float(np.mean(v)) for w, v in sorted(per_workpiece.items())},
+            "fn_mean_per_workpiece": {w: float(np.mean(v)) for w, v in sorted(fn_per_workpiece.items())}}
 
 
 def part_row(res: dict, ft_target: float, ft_limit: float = FT_LIMIT_N) -> dict:
@@ -181,17 +184,27 @@ DEMO_FT_TOLERANCE_N = 1.0    # the issue's and the paper's "F_T held within 1 N"
 
 
 def reproduces_demonstrations(evaluation: dict, demonstrated: dict[str, float],
+                              demonstrated_fn: dict[str, float] | None = None,
                               tolerance_n: float = DEMO_FT_TOLERANCE_N) -> dict:
-    """Whether the policy grinds each part it was shown with the F_T it was
-    shown there (its mean within ``tolerance_n`` of the demonstrations' on
-    that part). Judged on the training parts only, so that no part a result
-    is reported on (WP-S1..S5, RQ2) selects the policy."""
-    by: dict[str, list[float]] = {}
+    """Whether the policy grinds each part it was shown with the forces it
+    was shown there: mean F_T, and mean F_N where given, each within
+    ``tolerance_n`` of the demonstrations' on that part (the parts differ in
+    the F_N their F_T takes, so a policy that holds one F_N everywhere fails
+    on one of them). Judged on the training parts only, so that no part a
+    result is reported on (WP-S1..S5, RQ2) selects the policy."""
+    fn = demonstrated_fn or {}
+    by: dict[str, list[dict]] = {}
     for r in evaluation.get("rows", []):
         if r["workpiece"] in demonstrated:
-            by.setdefault(r["workpiece"], []).append(r["ft_mean"])
-    parts = {w: {"ft_mean": float(np.mean(v)), "demonstrated": demonstrated[w],
-                 "within": abs(float(np.mean(v)) - demonstrated[w]) <= tolerance_n} for w, v in sorted(by.items())}
+            by.setdefault(r["workpiece"], []).append(r)
+    parts = {}
+    for w, rows in sorted(by.items()):
+        ft = float(np.mean([r["ft_mean"] for r in rows]))
+        p = {"ft_mean": ft, "demonstrated": demonstrated[w], "within": abs(ft - demonstrated[w]) <= tolerance_n}
+        if w in fn:
+            f = float(np.mean([r["fn_mean"] for r in rows]))
+            p.update(fn_mean=f, demonstrated_fn=fn[w], within=p["within"] and abs(f - fn[w]) <= tolerance_n)
+        parts[w] = p
     return {"holds": bool(parts) and all(p["within"] for p in parts.values()), "tolerance_n": tolerance_n,
             "parts": parts}
 

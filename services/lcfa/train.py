@@ -303,8 +303,8 @@ def candidates_of(out_path: Path, result: TrainResult, ds: Dataset, settings_use
     return out
 
 
-def judge(candidates: list[tuple[str, Path]], parts: list[str], demonstrated: dict[str, float], engine: str,
-          say: Callable[[str], None]) -> list[tuple[str, Path, dict]]:
+def judge(candidates: list[tuple[str, Path]], parts: list[str], demonstrated: dict[str, float],
+          demonstrated_fn: dict[str, float], engine: str, say: Callable[[str], None]) -> list[tuple[str, Path, dict]]:
     """Each candidate's closed-loop evaluation, in order, until one passes
     (reaches the plane, in contact, under the limit on every part) and
     grinds the parts it was shown with the F_T it was shown there."""
@@ -315,7 +315,7 @@ def judge(candidates: list[tuple[str, Path]], parts: list[str], demonstrated: di
         say(f"closed-loop evaluation of the {label} checkpoint on {', '.join(parts)} ...")
         evaluation = evaluate(path, parts, [0], engine=engine, say=say)
         evaluation["candidate"] = label
-        evaluation["reproduces_demonstrations"] = reproduces_demonstrations(evaluation, demonstrated)
+        evaluation["reproduces_demonstrations"] = reproduces_demonstrations(evaluation, demonstrated, demonstrated_fn)
         store_evaluation(path, evaluation)
         tried.append((label, path, evaluation))
         if evaluation["passed"] and evaluation["reproduces_demonstrations"]["holds"]:
@@ -386,7 +386,8 @@ def train_and_select(ds: Dataset, arch: Architecture, tcfg: TrainConfig, inits: 
     if not evaluation["reproduces_demonstrations"]["holds"]:
         say(f"decompgrind train: no checkpoint of {len(results)} initialisation(s) grinds the training parts with "
             f"the demonstrated F_T (within {evaluation['reproduces_demonstrations']['tolerance_n']} N): "
-            + "; ".join(f"{w} {p['ft_mean']:.2f} N against {p['demonstrated']:.2f} N"
+            + "; ".join(f"{w} F_T {p['ft_mean']:.2f} N against {p['demonstrated']:.2f} N"
+                        + (f", F_N {p['fn_mean']:.2f} against {p['demonstrated_fn']:.2f} N" if "fn_mean" in p else "")
                         for w, p in evaluation["reproduces_demonstrations"]["parts"].items())
             + f"; kept the {label} checkpoint, which passes the closed-loop check")
     load_checkpoint(out_path)
@@ -535,7 +536,8 @@ def run(args: argparse.Namespace) -> int:
         parts = (args.eval_workpieces.split(",") if args.eval_workpieces
                  else training_parts(ds.recordings) + list(WP_S))
         shown = (demonstrations or {}).get("ft_mean_per_workpiece", {})
-        judge_fn = lambda cands: judge(cands, parts, shown, args.eval_engine, say)
+        shown_fn = (demonstrations or {}).get("fn_mean_per_workpiece", {})
+        judge_fn = lambda cands: judge(cands, parts, shown, shown_fn, args.eval_engine, say)
     from decompgrind.services.sequencer.runner import RunFailed
     try:
         result, evaluation, log, code = train_and_select(ds, arch, tcfg, inits, out_path, settings_used, training_of,
