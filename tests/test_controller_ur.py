@@ -445,6 +445,56 @@ def test_hybrid_segment_on_the_ur_doubles_presses_with_the_force_reference():
     assert forces[-1][1] == pytest.approx(0.0, abs=1e-6)             # and retracted out of contact at the end
 
 
+def move_5mm(cfg, offset_n=(0.0, 0.0), skips=(1,), seed=0):
+    """A 5 mm retract on the doubles, the follower's F/T reading offset by
+    ``offset_n`` (world [X, Z]) after zeroing, the loop reading every k-th
+    robot cycle (k drawn from ``skips``; 0: the same package twice).
+    Returns (reason, robot seconds, loop cycles)."""
+    import random
+    backend, _, follower_robot, clock = make_cell(cfg, follower_world=(-0.05, 0.0, 0.0, 0.0, 0.0, 0.0))
+    backend.connect()
+    # world X is the base's -Y, world Z its Z (BASE_ROT)
+    follower_robot.offset = follower_robot.offset - np.array([0.0, -offset_n[0], offset_n[1], 0.0, 0.0, 0.0])
+    sup = supervisor.Supervisor(cfg, "wall")
+    lmsg, fmsg = read_msgs(backend)
+    assert fmsg["f"] == pytest.approx(list(offset_n), abs=1e-9)
+    target = (fmsg["pose"][0] - 0.005, 0.0, 0.0, 0.0, 0.0, 0.0)
+    sup.start_move({"pose": target, "timeout_s": 10.0}, fmsg["t"], modes.Arm.from_msg(lmsg), modes.Arm.from_msg(fmsg))
+    rng, t0 = random.Random(seed), fmsg["t"]
+    for n in range(1, 100000):
+        lmsg, fmsg = read_msgs(backend)
+        leader, follower = modes.Arm.from_msg(lmsg), modes.Arm.from_msg(fmsg)
+        cyc = sup.step(follower.t, leader, follower, wall_now=follower.t)
+        c = cyc.commands
+        send(backend, {"t": follower.t, "seq": follower.seq, "u": c.u_l, "pose_target": c.pose_l},
+             {"t": follower.t, "seq": follower.seq, "u": c.u_f, "pose_target": c.pose_f, "mode": c.mode})
+        clock.advance_to(clock.now + rng.choice(skips) * cfg["period_s"])
+        if cyc.reply is not None:
+            return cyc.reply["reason"], follower.t - t0, n
+    raise AssertionError("the move never ended")
+
+
+def test_a_move_settles_whatever_offset_the_ft_sensor_kept_after_zeroing():
+    # the tracking PD (J Kp / 2 = 360 N/m) against an offset f that the
+    # admittance took for a push held the arm f / 360 off: 0.2 mm, the
+    # move's tolerance, at 0.072 N (ursim zeroes on one sample of its
+    # sigma 0.05 N noise; a real sensor's offset is larger): the move timed
+    # out (approach failed: timeout, docs/hardware.md)
+    cfg = ur_settings(virtual_mass_kg=[10.0, 10.0])
+    reason, robot_s, _ = move_5mm(cfg)
+    assert reason == "reached" and robot_s < 1.0, robot_s
+    for offset in ((0.3, 0.0), (-0.3, 0.0), (0.0, 0.3), (1.0, -1.0)):
+        got = move_5mm(cfg, offset)
+        assert got[0] == "reached" and got[1] == pytest.approx(robot_s, abs=0.01), (offset, got, robot_s)
+
+
+def test_position_modes_are_the_modes_without_a_force_term():
+    from decompgrind.services.controller.backends.ur import POSITION_MODES
+    assert {modes.Hold.name, modes.Brake.name, modes.MoveTo.name, "approach", "retract"} == POSITION_MODES
+    grinding = {modes.Demonstrate.name, modes.ExecutePolicy.name, modes.Hybrid.name, modes.ConstantSpeed.name}
+    assert not grinding & POSITION_MODES
+
+
 def test_protective_stop_is_reported_and_stops_both_arms():
     cfg = ur_settings()
     backend, leader_robot, follower_robot, _ = make_cell(cfg, follower_world=(-0.05, 0.0, 0.0, 0.0, 0.0, 0.0))

@@ -12,7 +12,10 @@ admittance with virtual mass M and damping D (settings ``ur``):
     M dv/dt = u + f_ext - D v,  v -> speedL
 
 the same per-axis model the simulated arms follow (m a = u + f - b v), so
-the law sees the same plant on both backends; J should equal M. The
+the law sees the same plant on both backends; J should equal M. f_ext is
+the measured force in the grinding modes and 0 in the position modes
+(``POSITION_MODES``), where a sensor offset would hold the arm off its
+target; simhw's arms feel no offset either. The
 orientation and the width Y follow ``pose_target`` with a proportional
 gain. Frames: each robot's base is placed in the cell world by
 ``<arm>_base_to_world``; states are reported and commands taken in world
@@ -37,6 +40,15 @@ from ..core import ArmCommand, ArmPair, CommandPair
 
 ARMS = ("leader", "follower")
 SAFETY_OK = (1, 2)            # NORMAL, REDUCED
+# The controller's modes that are a position servo (modes.py: the law's
+# tracking PD, or its brake, with no force term). In these the arm is a stiff
+# position-controlled robot: the measured force stays out of its admittance,
+# because an F/T offset f would hold the arm f / (J Kp / 2) off its target
+# (0.2 mm, a move's tolerance, at 0.072 N; ursim zeroes on one noisy sample,
+# sigma 0.05 N: moves that never settled, docs/hardware.md). The grinding
+# modes (demonstrate, policy, hybrid, speed) keep it: the hand's and the
+# belt's forces move the arms there, as on simhw.
+POSITION_MODES = frozenset({"hold", "brake", "move", "approach", "retract"})
 WATCHDOG_AFTER_CYCLES = 100   # the RTDE watchdogs start after this many cycles (0.2 s at 500 Hz)
 SAFETY_NAMES = {1: "normal", 2: "reduced", 3: "protective stop", 4: "recovery", 5: "safeguard stop",
                 6: "system emergency stop", 7: "robot emergency stop", 8: "violation", 9: "fault",
@@ -278,7 +290,8 @@ class UrBackend(ArmBackend):
             u = cmd.u
             if not all(math.isfinite(v) for v in u):
                 raise BackendError(f"{arm.name}: non-finite command reached the UR backend")
-            v, applied = self._admittance(arm, u, arm.f_ext)
+            f_ext = (0.0, 0.0) if commands.mode in POSITION_MODES else arm.f_ext
+            v, applied = self._admittance(arm, u, f_ext)
             xd = self._twist(arm, v, cmd.pose_target)
             try:
                 if not arm.c.speedL(xd, accel, 0.0):
