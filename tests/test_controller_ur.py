@@ -488,6 +488,19 @@ def test_a_move_settles_whatever_offset_the_ft_sensor_kept_after_zeroing():
         assert got[0] == "reached" and got[1] == pytest.approx(robot_s, abs=0.01), (offset, got, robot_s)
 
 
+def test_a_move_takes_the_same_robot_time_however_many_packages_the_loop_read():
+    # the loop reads every k-th robot package when it is late, the same one
+    # twice when it is early (0); the robot runs on at the last speedL. An
+    # admittance stepping one period per loop cycle took 0.62, 1.23, 0.88 and
+    # 1.79 s for this move at k = 2, 3, (0, 1), 5 (0.75 s every cycle)
+    cfg = ur_settings(virtual_mass_kg=[10.0, 10.0])
+    reason, robot_s, cycles = move_5mm(cfg)
+    assert reason == "reached" and cycles == pytest.approx(robot_s / cfg["period_s"], abs=1), (robot_s, cycles)
+    for skips in ((2,), (3,), (0, 1), (5,), (0, 1, 2, 3, 4)):
+        got = move_5mm(cfg, skips=skips)
+        assert got[0] == "reached" and got[1] == pytest.approx(robot_s, abs=0.03), (skips, got, robot_s)
+
+
 def test_position_modes_are_the_modes_without_a_force_term():
     from decompgrind.services.controller.backends.ur import POSITION_MODES
     assert {modes.Hold.name, modes.Brake.name, modes.MoveTo.name, "approach", "retract"} == POSITION_MODES

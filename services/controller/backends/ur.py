@@ -77,6 +77,15 @@ class _Arm:
         self.safety_reported = False
         self.pose_w = np.zeros(6)
         self.f_ext = (0.0, 0.0)       # the latest external force in world [X, Z]
+        self.stamp: float | None = None   # this robot's RTDE timestamp at the latest read
+        self.dt = 0.0                 # robot time since the read before: what the admittance integrates
+
+    def advance(self, stamp: float, period: float) -> None:
+        """The robot's clock at this read. A late loop reads every second or
+        third package (the robot ran on at the last speedL meanwhile), a fast
+        one the same package twice (dt 0)."""
+        self.dt = period if self.stamp is None else max(0.0, stamp - self.stamp)
+        self.stamp = stamp
 
     def state(self, t: float, seq: int, force_sign: float) -> dict:
         r = self.r
@@ -200,6 +209,7 @@ class UrBackend(ArmBackend):
             if not (arm.r.isConnected() and arm.c.isConnected()):
                 self._lost(arm, None)
             try:
+                arm.advance(stamp if arm is follower else float(arm.r.getTimestamp()), self.period)
                 mode = arm.r.getSafetyMode()
                 unsafe = arm.r.isProtectiveStopped() or arm.r.isEmergencyStopped() or mode not in SAFETY_OK
                 # the RTDE watchdog (or the pendant, or stopScript) ends ur_rtde's
@@ -247,18 +257,23 @@ class UrBackend(ArmBackend):
         self.events.append(("protective_stop", f"{arm.name}: {why}"))
 
     def _admittance(self, arm: _Arm, u, f_ext) -> tuple[list[float], list[float]]:
-        """One step of M dv/dt = u + f - D v; returns (v, u actually applied
-        after the speed limit)."""
+        """M dv/dt = u + f - D v over the robot time since the last read
+        (``arm.dt``), exact for u + f held over it; returns (v, u actually
+        applied after the speed limit). One period per loop cycle instead ran
+        the admittance at the loop's rate: slow when the loop read every
+        second or third package, and twice over one package read twice."""
         vmax = float(self.ur["speed_max_m_s"])
-        dt = self.period
+        dt = arm.dt
         applied = []
         for axis in (0, 1):
             m, d = arm.mass[axis], arm.damping[axis]
+            # dv per N of (u + f - D v0): (1 - exp(-D dt / M)) / D, dt / M without damping
+            gain = -math.expm1(-d * dt / m) / d if d != 0.0 else dt / m
             v0 = arm.v_cmd[axis]
-            v = v0 + (u[axis] + f_ext[axis] - d * v0) * dt / m
+            v = v0 + (u[axis] + f_ext[axis] - d * v0) * gain
             v_lim = max(-vmax, min(vmax, v))
             arm.v_cmd[axis] = v_lim
-            applied.append(u[axis] + (v_lim - v) * m / dt)
+            applied.append(u[axis] + (v_lim - v) / gain if gain > 0 else u[axis])
         return arm.v_cmd[:], applied
 
     def _twist(self, arm: _Arm, v_xz, pose_target) -> list[float]:
