@@ -222,7 +222,9 @@ def test_estop_stops_at_once_and_latches_through_a_reset_until_released(cell, zs
 
 SETPOINT_PUBLISHER = textwrap.dedent('''
     """Stands in for lcfa: holds grind/<cell>/alive/lcfa and answers every
-    follower state with seq % DECIMATION == 0 with a leader pressing FORCE newtons."""
+    follower state with seq % DECIMATION == 0, and the first one past a
+    multiple that never came (as lcfa's Decimator: a late ur loop reads every
+    second or third robot cycle), with a leader pressing FORCE newtons."""
     import sys, time, threading
     import zenoh
     sys.path.insert(0, {repo!r})
@@ -232,9 +234,12 @@ SETPOINT_PUBLISHER = textwrap.dedent('''
     conf.insert_json5("connect/endpoints", '["' + endpoint + '"]')
     with zenoh.open(conf) as s:
         pub = s.declare_publisher("grind/cell0/lcfa/setpoint", express=True, priority=zenoh.Priority.REAL_TIME)
+        last = [None]
         def on_state(sample):
             st = codec.decode(sample.payload.to_bytes())
-            if st["seq"] % decimation:
+            k, prev = st["seq"], last[0]
+            last[0] = k
+            if k % decimation and (prev is None or k // decimation == prev // decimation):
                 return
             x, dx, f = st["x"], st["dx"], st["f"]
             z = [x[0] + gap, 0.0, dx[0], 0.0, force, -f[1]]

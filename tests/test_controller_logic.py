@@ -253,6 +253,9 @@ def test_policy_freshness_by_clock():
     assert wall.fresh(sp, 0, 10.09) and not wall.fresh(sp, 0, 10.11)
     lock = safety.PolicyFreshness(cfg, "lockstep")
     assert lock.fresh(sp, 200, 1e9) and not lock.fresh(sp, 201, 0.0)
+    # the ur backend: the robot's cycles since the state, whatever the wall clock did
+    ur = safety.PolicyFreshness({**cfg, "backend": "ur"}, "wall")
+    assert ur.fresh(sp, 200, 1e9) and not ur.fresh(sp, 201, 10.0) and not ur.fresh(sp, 99, 10.0)
     assert lock.due_tick(150) == 150 and lock.due_tick(199) == 150
 
 

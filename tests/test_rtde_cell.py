@@ -141,11 +141,10 @@ def test_rtde_demonstration_segment_on_wp_s1_reaches_the_surface_under_the_force
 @pytest.mark.slow
 def test_rtde_policy_segment_on_wp_s1_reaches_the_surface_under_the_force_limit(urcell, zsession,
                                                                                  setpoint_publisher):
-    # a setpoint older than 2 policy periods (0.1 s) is stale on the wall
-    # clock; on this loaded host the scripted lcfa's round trip took longer
-    # in 3 of 4 runs (stale_policy before contact). Like the 1 Hz watchdog,
-    # 0.5 s here: this test is about the contact, test_controller_* about staleness
-    cell = urcell("WP-S1", "controller.stale_policy_periods=10.0")
+    # the default staleness (2 policy periods of the robot's clock, 0.1 s):
+    # on the wall clock it needed 0.5 s on this host, where ursim's starved
+    # plant lost the time (docs/hardware.md)
+    cell = urcell("WP-S1")
     setpoint_publisher(3.0, decimation=25)          # 20 Hz at the UR's 500 Hz
     wait_for(lambda: zquery(zsession, f"{CELL}/controller/status")["lcfa_alive"], 20, "lcfa's token")
     reply = zquery(zsession, f"{CELL}/ctl/segment", {"id": "pol", "method": "policy",

@@ -31,8 +31,8 @@ from conftest import REPO
 
 MODEL = Path(os.environ.get("DECOMPGRIND_GRIND_MODEL", REPO / "models" / "lcfa-wp-t-66aa441021b1.pt"))
 # on this loaded host (see tests/test_rtde_cell.py): the RTDE watchdog at
-# 1 Hz and a setpoint stale after 0.5 s, not the lab's 100 Hz and 0.1 s
-LOADED_HOST = ["controller.ur.watchdog_hz=1.0", "controller.stale_policy_periods=10.0"]
+# 1 Hz, not the lab's 100 Hz (the policy's staleness is the default)
+LOADED_HOST = ["controller.ur.watchdog_hz=1.0"]
 FIGURES = ("grinding_time_s", "ft_mean", "fn_mean", "ft_max", "removed_depth_mm", "contact_ratio")
 
 

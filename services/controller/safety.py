@@ -5,7 +5,8 @@ small classes (no I/O).
   paper's 9 N) stops the segment and retracts.
 - :class:`PolicyFreshness`: a setpoint older than ``stale_policy_periods``
   policy periods is stale (wall clock; in lockstep, ticks of cell time, and
-  the loop waits for the setpoint of each policy tick).
+  the loop waits for the setpoint of each policy tick; on the ur backend,
+  cycles of the robot's own clock).
 - :class:`CommandGuard`: every command is finite and within the force,
   velocity and workspace limits, or it is not sent: both arms get a brake
   command instead, and the replacement is counted.
@@ -50,6 +51,13 @@ class PolicyFreshness:
 
     def __init__(self, cfg: dict, clock: str):
         self.clock = clock
+        # the ur backend's seq is the robot's own cycle (backends/ur.py): a
+        # setpoint's age is the robot time since the state it answers, which
+        # on real arms is wall time. The wall clock also counted what ursim's
+        # starved plant lost: ticks 50 ms of robot time apart arrived 160 ms
+        # apart (p50; p99 365 ms) at load 11-13, lcfa's answer 3.5 ms after
+        # its state (p99 38 ms) (docs/hardware.md)
+        self.robot_clock = clock == "lockstep" or cfg["backend"] == "ur"
         self.decimation = int(cfg["decimation"])
         self.max_age_ticks = cfg["stale_policy_periods"] * self.decimation
         self.max_age_s = self.max_age_ticks * cfg["period_s"]
@@ -57,7 +65,7 @@ class PolicyFreshness:
     def fresh(self, sp: Setpoint | None, k: int, wall_now: float) -> bool:
         if sp is None:
             return False
-        if self.clock == "lockstep":
+        if self.robot_clock:
             return 0 <= k - sp.seq <= self.max_age_ticks
         return wall_now - sp.received_wall <= self.max_age_s
 

@@ -33,7 +33,8 @@ DEFAULTS = {
     "eps_steps": 10,
     # Policy: lcfa answers every `decimation` follower states (50 = 20 Hz at 1 kHz).
     "decimation": 50,
-    # A setpoint older than this many policy periods is stale (wall clock).
+    # A setpoint older than this many policy periods is stale (wall clock;
+    # lockstep and the ur backend: cycles of the arms' clock since its state).
     "stale_policy_periods": 2.0,
     # No setpoint within this many policy periods of the policy phase's start: no_policy.
     "no_policy_periods": 10.0,
