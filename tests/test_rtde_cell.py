@@ -56,17 +56,18 @@ class UrCell:
 
 @pytest.fixture
 def urcell(start_service, zsession):
-    """start(workpiece, *controller --set) -> UrCell: ursim and the
-    controller on the ur backend, armed."""
+    """start(workpiece, *controller --set, ursim_sets=(--set, ...)) -> UrCell:
+    ursim and the controller on the ur backend, armed."""
     made = []
 
-    def start(workpiece: str = "WP-S1", *controller_sets: str) -> UrCell:
+    def start(workpiece: str = "WP-S1", *controller_sets: str, ursim_sets: tuple[str, ...] = ()) -> UrCell:
         net = f"127.{random.randint(100, 250)}.{random.randint(0, 255)}"
         hosts = (f"{net}.2", f"{net}.3")
         cfg = {**URSIM, "leader_host": hosts[0], "follower_host": hosts[1]}
         ursim = start_service("ursim", "--set", f'ursim.leader_host="{hosts[0]}"',
                               "--set", f'ursim.follower_host="{hosts[1]}"',
-                              "--set", f'ursim.cell.workpiece="{workpiece}"')
+                              "--set", f'ursim.cell.workpiece="{workpiece}"',
+                              *[a for s in ursim_sets for a in ("--set", s)])
         sets = controller_overrides(cfg) + [f"controller.ur.watchdog_hz={WATCHDOG_HZ}", *controller_sets]
         tap = Tap(zsession)
         ctl = start_service("controller", *[a for s in sets for a in ("--set", s)])
@@ -121,6 +122,26 @@ def test_rtde_connect_sets_tcp_payload_watchdog_and_zeroes_the_sensor(urcell, zs
     assert reply["ok"], reply
     pose = robot_status(cell.follower)["pose"]
     assert abs(pose[0] - target[0]) < 0.5e-3, pose
+
+
+@pytest.mark.slow
+def test_rtde_moves_settle_whatever_offset_the_ft_zeroing_left(urcell, zsession):
+    # zeroFtSensor takes one sample: ursim's sensor noise at 0.3 N leaves an
+    # offset of that order (a real sensor's is larger). Before the position
+    # modes kept the measured force out of the admittance, the tracking PD
+    # held the arm offset / 360 N/m off its target, past the 0.2 mm tolerance
+    # from 0.072 N: the protective-stop test with this noise failed 3 of 3
+    # (its approach never ended, no contact in 60 s), 3 of 3 pass now
+    cell = urcell("WP-S1", ursim_sets=("ursim.cell.noise.f_n=0.3",))
+    wait_for(lambda: len(follower_states(cell.tap)) > 200, 10.0, "200 follower states")
+    offset = [sum(s["f"][i] for s in follower_states(cell.tap)[-200:]) / 200 for i in (0, 1)]
+    start = follower_states(cell.tap)[-1]["pose"]
+    for dx in (-0.005, 0.005):
+        target = [start[0] + dx, 0.0, 0.0, 0.0, 0.0, 0.0]
+        reply = zquery(zsession, f"{CELL}/ctl/move", {"pose": target, "timeout_s": 10.0}, 60)
+        assert reply["ok"], (reply, offset)
+        pose = robot_status(cell.follower)["pose"]
+        assert abs(pose[0] - target[0]) < 0.3e-3, (pose, target, offset)
 
 
 @pytest.mark.slow
