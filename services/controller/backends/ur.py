@@ -12,7 +12,10 @@ admittance with virtual mass M and damping D (settings ``ur``):
     M dv/dt = u + f_ext - D v,  v -> speedL
 
 the same per-axis model the simulated arms follow (m a = u + f - b v), so
-the law sees the same plant on both backends; J should equal M. The
+the law sees the same plant on both backends; J should equal M. f_ext is
+the measured force in the grinding modes and 0 in the position modes
+(``POSITION_MODES``), where a sensor offset would hold the arm off its
+target; simhw's arms feel no offset either. The
 orientation and the width Y follow ``pose_target`` with a proportional
 gain. Frames: each robot's base is placed in the cell world by
 ``<arm>_base_to_world``; states are reported and commands taken in world
@@ -37,6 +40,15 @@ from ..core import ArmCommand, ArmPair, CommandPair
 
 ARMS = ("leader", "follower")
 SAFETY_OK = (1, 2)            # NORMAL, REDUCED
+# The controller's modes that are a position servo (modes.py: the law's
+# tracking PD, or its brake, with no force term). In these the arm is a stiff
+# position-controlled robot: the measured force stays out of its admittance,
+# because an F/T offset f would hold the arm f / (J Kp / 2) off its target
+# (0.2 mm, a move's tolerance, at 0.072 N; ursim zeroes on one noisy sample,
+# sigma 0.05 N: moves that never settled, docs/hardware.md). The grinding
+# modes (demonstrate, policy, hybrid, speed) keep it: the hand's and the
+# belt's forces move the arms there, as on simhw.
+POSITION_MODES = frozenset({"hold", "brake", "move", "approach", "retract"})
 WATCHDOG_AFTER_CYCLES = 100   # the RTDE watchdogs start after this many cycles (0.2 s at 500 Hz)
 SAFETY_NAMES = {1: "normal", 2: "reduced", 3: "protective stop", 4: "recovery", 5: "safeguard stop",
                 6: "system emergency stop", 7: "robot emergency stop", 8: "violation", 9: "fault",
@@ -65,6 +77,15 @@ class _Arm:
         self.safety_reported = False
         self.pose_w = np.zeros(6)
         self.f_ext = (0.0, 0.0)       # the latest external force in world [X, Z]
+        self.stamp: float | None = None   # this robot's RTDE timestamp at the latest read
+        self.dt = 0.0                 # robot time since the read before: what the admittance integrates
+
+    def advance(self, stamp: float, period: float) -> None:
+        """The robot's clock at this read. A late loop reads every second or
+        third package (the robot ran on at the last speedL meanwhile), a fast
+        one the same package twice (dt 0)."""
+        self.dt = period if self.stamp is None else max(0.0, stamp - self.stamp)
+        self.stamp = stamp
 
     def state(self, t: float, seq: int, force_sign: float) -> dict:
         r = self.r
@@ -188,6 +209,7 @@ class UrBackend(ArmBackend):
             if not (arm.r.isConnected() and arm.c.isConnected()):
                 self._lost(arm, None)
             try:
+                arm.advance(stamp if arm is follower else float(arm.r.getTimestamp()), self.period)
                 mode = arm.r.getSafetyMode()
                 unsafe = arm.r.isProtectiveStopped() or arm.r.isEmergencyStopped() or mode not in SAFETY_OK
                 # the RTDE watchdog (or the pendant, or stopScript) ends ur_rtde's
@@ -235,18 +257,23 @@ class UrBackend(ArmBackend):
         self.events.append(("protective_stop", f"{arm.name}: {why}"))
 
     def _admittance(self, arm: _Arm, u, f_ext) -> tuple[list[float], list[float]]:
-        """One step of M dv/dt = u + f - D v; returns (v, u actually applied
-        after the speed limit)."""
+        """M dv/dt = u + f - D v over the robot time since the last read
+        (``arm.dt``), exact for u + f held over it; returns (v, u actually
+        applied after the speed limit). One period per loop cycle instead ran
+        the admittance at the loop's rate: slow when the loop read every
+        second or third package, and twice over one package read twice."""
         vmax = float(self.ur["speed_max_m_s"])
-        dt = self.period
+        dt = arm.dt
         applied = []
         for axis in (0, 1):
             m, d = arm.mass[axis], arm.damping[axis]
+            # dv per N of (u + f - D v0): (1 - exp(-D dt / M)) / D, dt / M without damping
+            gain = -math.expm1(-d * dt / m) / d if d != 0.0 else dt / m
             v0 = arm.v_cmd[axis]
-            v = v0 + (u[axis] + f_ext[axis] - d * v0) * dt / m
+            v = v0 + (u[axis] + f_ext[axis] - d * v0) * gain
             v_lim = max(-vmax, min(vmax, v))
             arm.v_cmd[axis] = v_lim
-            applied.append(u[axis] + (v_lim - v) * m / dt)
+            applied.append(u[axis] + (v_lim - v) / gain if gain > 0 else u[axis])
         return arm.v_cmd[:], applied
 
     def _twist(self, arm: _Arm, v_xz, pose_target) -> list[float]:
@@ -278,7 +305,8 @@ class UrBackend(ArmBackend):
             u = cmd.u
             if not all(math.isfinite(v) for v in u):
                 raise BackendError(f"{arm.name}: non-finite command reached the UR backend")
-            v, applied = self._admittance(arm, u, arm.f_ext)
+            f_ext = (0.0, 0.0) if commands.mode in POSITION_MODES else arm.f_ext
+            v, applied = self._admittance(arm, u, f_ext)
             xd = self._twist(arm, v, cmd.pose_target)
             try:
                 if not arm.c.speedL(xd, accel, 0.0):
