@@ -307,7 +307,7 @@ def judge(candidates: list[tuple[str, Path]], parts: list[str], demonstrated: di
           demonstrated_fn: dict[str, float], engine: str, say: Callable[[str], None]) -> list[tuple[str, Path, dict]]:
     """Each candidate's closed-loop evaluation, in order, until one passes
     (reaches the plane, in contact, under the limit on every part) and
-    grinds the parts it was shown with the F_T it was shown there."""
+    grinds the parts it was shown with the forces it was shown there."""
     from .evaluate import evaluate, reproduces_demonstrations
     from .model import store_evaluation
     tried = []
@@ -345,9 +345,8 @@ def train_and_select(ds: Dataset, arch: Architecture, tcfg: TrainConfig, inits: 
     no failure to restart on: the first initialisation is kept. Returns the
     kept result, its evaluation, what each initialisation gave, and the
     exit code (3: no checkpoint passed)."""
-    from .model import load_checkpoint
     tried: list[tuple[str, Path, dict]] = []
-    results: list[TrainResult] = []
+    first: TrainResult | None = None
     kept_of: dict[Path, TrainResult] = {}
     log = []
     for i in range(inits if judge_fn is not None else 1):
@@ -356,7 +355,7 @@ def train_and_select(ds: Dataset, arch: Architecture, tcfg: TrainConfig, inits: 
             say(f"no checkpoint so far passes and reproduces the demonstrations: initialisation {i + 1} of {inits} "
                 f"(seed {cfg_i.seed})")
         result = train_fn(cfg_i, i)
-        results.append(result)
+        first = first or result
         entry = {"seed": cfg_i.seed, "val_loss": result.val_loss, "best_epoch": result.best_epoch,
                  "epochs_run": result.epochs_run}
         log.append(entry)
@@ -373,24 +372,22 @@ def train_and_select(ds: Dataset, arch: Architecture, tcfg: TrainConfig, inits: 
         if any(ev["passed"] and ev["reproduces_demonstrations"]["holds"] for _l, _p, ev in now):
             break
     if judge_fn is None:
-        return results[0], None, log, 0
+        assert first is not None
+        return first, None, log, 0
     label, path, evaluation = choose(tried)
     path.replace(out_path)
-    for _label, other, _ev in tried:
-        other.unlink(missing_ok=True)
-    for other in kept_of:
+    for other in kept_of:       # every candidate written, judged or not
         other.unlink(missing_ok=True)
     result = kept_of[path]
     if not evaluation["passed"]:
         return result, evaluation, log, 3
     if not evaluation["reproduces_demonstrations"]["holds"]:
-        say(f"decompgrind train: no checkpoint of {len(results)} initialisation(s) grinds the training parts with "
-            f"the demonstrated F_T (within {evaluation['reproduces_demonstrations']['tolerance_n']} N): "
+        say(f"decompgrind train: no checkpoint of {len(log)} initialisation(s) grinds the training parts with "
+            f"the demonstrated forces (within {evaluation['reproduces_demonstrations']['tolerance_n']} N): "
             + "; ".join(f"{w} F_T {p['ft_mean']:.2f} N against {p['demonstrated']:.2f} N"
                         + (f", F_N {p['fn_mean']:.2f} against {p['demonstrated_fn']:.2f} N" if "fn_mean" in p else "")
                         for w, p in evaluation["reproduces_demonstrations"]["parts"].items())
             + f"; kept the {label} checkpoint, which passes the closed-loop check")
-    load_checkpoint(out_path)
     return result, evaluation, log, 0
 
 
