@@ -201,6 +201,64 @@ def test_a_further_initialisation_only_when_no_checkpoint_passes_and_reproduces(
     assert ev is None and code == 0 and trained_seeds == [0]
 
 
+def test_an_interrupted_training_of_several_initialisations_resumes_with_the_next(recordings, tmp_path):
+    """Killed while its second initialisation trains, a training resumes
+    from the log of the first (its candidates' verdicts read back from their
+    files, not judged again) and keeps the first's checkpoint when nothing
+    later is better: the result names that initialisation's figures."""
+    ds = build_dataset(recordings, decimation=50, phases=1, seed=0)
+    arch = model.Architecture(hidden=8, layers=1)
+    tcfg = train.TrainConfig(window=10, epochs=3, patience=3, seed=0, device="cpu")
+    out = tmp_path / "m.pt"
+    trained: list[int] = []
+    judged: list[str] = []
+    progress: dict = {}
+
+    class Killed(Exception):
+        pass
+
+    def train_fn(cfg, i):
+        if i == 1 and not progress.get("resumed"):
+            raise Killed()
+        trained.append(i)
+        return train.train_policy(ds, arch, cfg)
+
+    def judge_fn(cands):   # the first initialisation's best passes without reproducing; nothing else passes
+        tried = []
+        for label, path in cands:
+            judged.append(label)
+            ev = {"passed": label == "best validation loss", "summary": "", "runs": 1, "failed": 0,
+                  "reproduces_demonstrations": {"holds": False, "tolerance_n": 1.0, "parts": {}}}
+            model.store_evaluation(path, ev)
+            tried.append((label, path, ev))
+        return tried
+
+    def on_init(i, log):
+        progress["init"], progress["earlier"] = i, [dict(e) for e in log]
+
+    with pytest.raises(Killed):
+        train.train_and_select(ds, arch, tcfg, 2, out, {"decimation": 50}, train.training_figures, train_fn,
+                               judge_fn, lambda text: None, None, on_init)
+    assert progress["init"] == 1 and len(progress["earlier"]) == 1 and trained == [0]
+    first = progress["earlier"][0]
+    assert all(out.with_name(c["file"]).exists() for c in first["candidates"])
+    judged.clear()
+    progress["resumed"] = True
+    result, ev, log, code = train.train_and_select(ds, arch, tcfg, 2, out, {"decimation": 50}, train.training_figures,
+                                                   train_fn, judge_fn, lambda text: None, progress["earlier"], on_init)
+    assert trained == [0, 1] and all(label.endswith("initialisation 2") for label in judged)   # not judged again
+    assert code == 0
+    assert ev["passed"] and len(log) == 2 and result.val_loss == pytest.approx(first["val_loss"])
+    assert result.best_epoch == first["best_epoch"] and model.load_checkpoint(out).evaluation["passed"]
+    assert not list(tmp_path.glob("m.init*"))                        # every candidate file removed
+    # a candidate the log names but whose file is gone: a clear refusal, nothing trained
+    trained.clear()
+    with pytest.raises(model.CheckpointError, match="no such checkpoint"):
+        train.train_and_select(ds, arch, tcfg, 2, tmp_path / "gone.pt", {}, train.training_figures, train_fn,
+                               judge_fn, lambda text: None, progress["earlier"], on_init)
+    assert trained == []
+
+
 def test_reproduces_demonstrations_is_judged_on_the_training_parts_only():
     from decompgrind.services.lcfa.evaluate import reproduces_demonstrations
     rows = [{"workpiece": "WP-T1", "ft_mean": 3.0}, {"workpiece": "WP-T2", "ft_mean": 4.4},

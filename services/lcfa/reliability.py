@@ -101,8 +101,8 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--patience", type=int)
     parser.add_argument("--phases", type=int)
     parser.add_argument("--input-noise", type=float)
-    parser.add_argument("--inits", type=int, help="initialisations per seed, the lowest validation loss kept "
-                        "(train --inits; default 1)")
+    parser.add_argument("--inits", type=int, help="at most this many initialisations per seed (train --inits; "
+                        "default: the recipe's, 3)")
     parser.add_argument("--hidden", type=int)
     parser.add_argument("--layers", type=int)
     parser.add_argument("--rejudge", action="store_true",

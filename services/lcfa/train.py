@@ -27,7 +27,8 @@ import torch
 from decompgrind.shared import settings as settings_mod
 
 from .dataset import Dataset, DatasetError, Sequence, build_dataset, expand
-from .model import Architecture, LCFANet, Normalization, predict_zl, save_checkpoint
+from .model import (Architecture, CheckpointError, LCFANet, Normalization, load_checkpoint, predict_zl, read_evaluation,
+                    save_checkpoint)
 from .step import resolve_device
 from .stream import MIRROR
 
@@ -337,23 +338,40 @@ def train_and_select(ds: Dataset, arch: Architecture, tcfg: TrainConfig, inits: 
                      settings_used: dict, training_of: Callable[[TrainResult], dict],
                      train_fn: Callable[[TrainConfig, int], TrainResult],
                      judge_fn: Callable[[list[tuple[str, Path]]], list[tuple[str, Path, dict]]] | None,
-                     say: Callable[[str], None]) -> tuple[TrainResult, dict | None, list[dict], int]:
+                     say: Callable[[str], None], earlier: list[dict] | None = None,
+                     on_init: Callable[[int, list[dict]], None] | None = None,
+                     ) -> tuple[TrainResult, dict | None, list[dict], int]:
     """Train initialisation after initialisation of the seed (same split)
     until one gives a checkpoint that passes the closed-loop check and
     reproduces the demonstrations (``judge_fn``; at most ``inits``), keep
     the chosen one at ``out_path``. Without a judge (``--no-eval``) there is
     no failure to restart on: the first initialisation is kept. Returns the
     kept result, its evaluation, what each initialisation gave, and the
-    exit code (3: no checkpoint passed)."""
+    exit code (3: no checkpoint passed).
+
+    ``earlier``: the log of initialisations already trained and judged (a
+    resumed training's); their candidates are read back from their files
+    and the loop goes on with the next. ``on_init(i, log)`` is told before
+    initialisation i trains, so the resume state can name it."""
     tried: list[tuple[str, Path, dict]] = []
     first: TrainResult | None = None
-    kept_of: dict[Path, TrainResult] = {}
-    log = []
-    for i in range(inits if judge_fn is not None else 1):
+    kept_of: dict[Path, TrainResult | None] = {}
+    log = [dict(e) for e in earlier or []]
+    for entry in log:           # judged before an interruption: their verdicts are in their files
+        for cand in entry["candidates"]:
+            path = out_path.with_name(cand["file"])
+            evaluation = read_evaluation(path)
+            if evaluation is None:
+                raise CheckpointError(path, "a judged candidate of the resumed training has no evaluation")
+            kept_of[path] = None
+            tried.append((cand["candidate"], path, evaluation))
+    for i in range(len(log), inits if judge_fn is not None else 1):
         cfg_i = tcfg if i == 0 else replace(tcfg, seed=init_seed(tcfg.seed, i))
         if i:
             say(f"no checkpoint so far passes and reproduces the demonstrations: initialisation {i + 1} of {inits} "
                 f"(seed {cfg_i.seed})")
+        if on_init is not None:
+            on_init(i, log)
         result = train_fn(cfg_i, i)
         first = first or result
         entry = {"seed": cfg_i.seed, "val_loss": result.val_loss, "best_epoch": result.best_epoch,
@@ -366,19 +384,22 @@ def train_and_select(ds: Dataset, arch: Architecture, tcfg: TrainConfig, inits: 
             kept_of[path] = result
         now = judge_fn(cands)
         tried += now
-        entry["candidates"] = [{"candidate": lb, "passed": ev["passed"],
+        entry["candidates"] = [{"candidate": lb, "file": p.name, "passed": ev["passed"],
                                 "reproduces_demonstrations": ev["reproduces_demonstrations"]["holds"]}
-                               for lb, _p, ev in now]
+                               for lb, p, ev in now]
         if any(ev["passed"] and ev["reproduces_demonstrations"]["holds"] for _l, _p, ev in now):
             break
     if judge_fn is None:
         assert first is not None
         return first, None, log, 0
     label, path, evaluation = choose(tried)
+    kept = kept_of[path]
+    if kept is None:            # an initialisation trained before the resume: its network is in its file
+        kept = result_of_checkpoint(path)
     path.replace(out_path)
     for other in kept_of:       # every candidate written, judged or not
         other.unlink(missing_ok=True)
-    result = kept_of[path]
+    result = kept
     if not evaluation["passed"]:
         return result, evaluation, log, 3
     if not evaluation["reproduces_demonstrations"]["holds"]:
@@ -389,6 +410,28 @@ def train_and_select(ds: Dataset, arch: Architecture, tcfg: TrainConfig, inits: 
                         for w, p in evaluation["reproduces_demonstrations"]["parts"].items())
             + f"; kept the {label} checkpoint, which passes the closed-loop check")
     return result, evaluation, log, 0
+
+
+def training_figures(result: TrainResult) -> dict:
+    """A training's figures as its checkpoint's provenance keeps them."""
+    return {"val_loss": result.val_loss, "train_loss": result.train_loss, "best_epoch": result.best_epoch,
+            "epochs_run": result.epochs_run, "stopped_early": result.stopped_early, "seconds": result.seconds,
+            "baseline_mean_loss": result.baselines["mean"], "baseline_mirror_loss": result.baselines["mirror"],
+            "baseline_skip_loss": result.baselines["skip"],
+            "val_rmse": result.val_rmse, "val_loss_per_number": result.val_loss_per_number}
+
+
+def result_of_checkpoint(path: Path) -> TrainResult:
+    """training_figures read back from a judged candidate (candidates_of
+    writes them into its provenance), for one trained before a resume."""
+    ck = load_checkpoint(path)
+    t = ck.training
+    return TrainResult(net=ck.net, best_epoch=int(t["best_epoch"]), epochs_run=int(t["epochs_run"]),
+                       val_loss=float(t["val_loss"]), train_loss=float(t["train_loss"]),
+                       baselines={"mean": float(t["baseline_mean_loss"]), "mirror": float(t["baseline_mirror_loss"]),
+                                  "skip": float(t["baseline_skip_loss"])},
+                       stopped_early=bool(t["stopped_early"]), seconds=float(t["seconds"]),
+                       val_rmse=list(t.get("val_rmse", [])), val_loss_per_number=list(t.get("val_loss_per_number", [])))
 
 
 def _plain_rng_state(state: dict) -> dict:
@@ -446,10 +489,6 @@ def run(args: argparse.Namespace) -> int:
         return 2
     if args.no_eval:        # no closed-loop verdict to restart on
         inits = 1
-    if inits > 1 and args.resume:
-        print("decompgrind train: --resume goes on with one initialisation's state: use it without --inits",
-              file=sys.stderr)
-        return 2
     threads = pick(args.threads, tc["threads"])
     if threads > 0:
         torch.set_num_threads(threads)
@@ -494,7 +533,13 @@ def run(args: argparse.Namespace) -> int:
             print(f"decompgrind train: --resume: {exc}", file=sys.stderr)
             return 2
         if not args.quiet:
-            print(f"resuming from epoch {resume['epoch']} ({state_path})", file=sys.stderr)
+            print(f"resuming from epoch {resume['epoch']} of initialisation {int(resume.get('init', 0)) + 1} "
+                  f"({state_path})", file=sys.stderr)
+    # which initialisation is training, and what the earlier ones gave: in the
+    # resume state, so --resume goes on with the same one after their verdicts
+    progress: dict = {"init": 0, "earlier": []}
+    resumed_init = int(resume.get("init", 0)) if resume is not None else 0
+    earlier = list(resume.get("earlier", [])) if resume is not None else []
 
     best_so_far = [math.inf]       # over the initialisations trained so far
 
@@ -504,27 +549,23 @@ def run(args: argparse.Namespace) -> int:
             best_so_far[0] = snap.state["best_val_loss"]
             save_checkpoint(out_path, snap.net, ds.norm, ds.output_lo, ds.output_hi, settings_used, ds.recordings,
                             {"partial": True, "best_epoch": snap.epoch, "val_loss": snap.state["best_val_loss"]})
-        if inits == 1:
-            _save_state(state_path, {**snap.state, "identity": identity})
+        _save_state(state_path, {**snap.state, "identity": identity, **progress})
 
     from .evaluate import WP_S, demonstration_forces, describe_failure, training_parts
-    from .model import load_checkpoint
     demonstrations = demonstration_forces(ds.recordings)
 
     def training_of(result: TrainResult) -> dict:
-        return {"val_loss": result.val_loss, "train_loss": result.train_loss, "best_epoch": result.best_epoch,
-                "epochs_run": result.epochs_run, "stopped_early": result.stopped_early, "seconds": result.seconds,
-                "baseline_mean_loss": result.baselines["mean"], "baseline_mirror_loss": result.baselines["mirror"],
-                "baseline_skip_loss": result.baselines["skip"],
-                "val_rmse": result.val_rmse, "val_loss_per_number": result.val_loss_per_number,
-                "skip": [float(v) for v in ds.norm.skip], "held_out": bool(ds.val), **info,
-                "demonstrations": demonstrations}
+        return {**training_figures(result), "skip": [float(v) for v in ds.norm.skip], "held_out": bool(ds.val),
+                **info, "demonstrations": demonstrations}
 
     # Initialisation i > 0 draws its weights and batches from another seed;
     # the split stays the seed's, so their validation losses compare.
     def train_fn(cfg_i: TrainConfig, i: int) -> TrainResult:
         return train_policy(ds, arch, cfg_i, None if args.quiet else _progress_printer(), on_epoch,
-                            resume if i == 0 else None)
+                            resume if i == resumed_init else None)
+
+    def on_init(i: int, log: list[dict]) -> None:
+        progress["init"], progress["earlier"] = i, [dict(e) for e in log]
 
     say = (lambda text: None) if args.quiet else (lambda text: print(text, file=sys.stderr, flush=True))
     warn = lambda text: print(text, file=sys.stderr, flush=True)
@@ -538,10 +579,13 @@ def run(args: argparse.Namespace) -> int:
     from decompgrind.services.sequencer.runner import RunFailed
     try:
         result, evaluation, log, code = train_and_select(ds, arch, tcfg, inits, out_path, settings_used, training_of,
-                                                         train_fn, judge_fn, warn)
+                                                         train_fn, judge_fn, warn, earlier, on_init)
     except RunFailed as exc:
         print(f"decompgrind train: the closed-loop evaluation could not run: {exc}", file=sys.stderr)
         return 1
+    except CheckpointError as exc:   # --resume: an earlier initialisation's candidate is gone or unjudged
+        print(f"decompgrind train: --resume: {exc}", file=sys.stderr)
+        return 2
     training = training_of(result)
     if inits > 1:
         training["initialisations"] = log
