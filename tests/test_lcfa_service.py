@@ -143,9 +143,9 @@ def test_service_answers_each_policy_tick_like_the_offline_policy(tmp_path, rout
         assert g["model_id"] == offline.model_id
     status = zquery(zsession, "grind/cell0/lcfa/status")
     assert status["model"] == offline.model_id and status["device"] == "cpu"
-    assert status["rejected"]["hw/follower/state"] == 5        # 3 malformed + 2 duplicates
+    assert status["rejected"]["hw/follower/state"] == 3        # the malformed ones
+    assert status["repeated_ticks_ignored"] == 2               # the re-sent ticks: not stepped, not warned of
     assert status["resets"] == 3 and status["published"] == 11 and status["suppressed"] == 0
-    assert "duplicate" in status["last_rejection"]["hw/follower/state"]
 
 
 def test_unusable_model_settings_give_a_reason(tmp_path):

@@ -10,9 +10,11 @@ time plus the step's compute time on the wall clock.
 Started without a usable model (setting ``model = ""``, a missing file, a
 checkpoint that fails its checks) it stays up, answers ``lcfa/status`` with
 ``{"model": null, "reason": ...}`` and publishes nothing; the controller then
-refuses policy segments (``no_policy``). A duplicate follower state (a
-re-sent lockstep tick) is rejected and counted like a malformed one; a seq
-that jumps or goes back, or the same seq with another state (the cell reset
+refuses policy segments (``no_policy``). A duplicate follower state (simhw
+re-sends the tick it waits on every ``lockstep_republish_s`` of wall time,
+e.g. while a plan is computed) is not stepped twice: it is ignored and
+counted (``repeated_ticks_ignored``, as the controller does); a seq that
+jumps or goes back, or the same seq with another state (the cell reset
 while its tick 0 waited), resets the recurrent state (see stream.py).
 """
 from __future__ import annotations
@@ -21,7 +23,6 @@ import logging
 import threading
 
 from decompgrind.shared import realtime
-from decompgrind.shared.codec import BadMessage
 from decompgrind.shared.runtime import Node
 from decompgrind.shared.settings import resolve_path
 
@@ -67,6 +68,7 @@ class LcfaServer:
         self.last_seq: int | None = None
         self.last_z: tuple[float, ...] | None = None
         self.published = 0
+        self.repeats_ignored = 0
         self._lock = threading.Lock()
         self.pub = node.publisher("lcfa/setpoint")
         if self.policy is None:
@@ -84,7 +86,8 @@ class LcfaServer:
                 # have been charged); the same seq with another state is a new
                 # stream: the cell was reset while its tick 0 was waiting
                 if z == self.last_z:
-                    raise BadMessage(f"seq {seq}: duplicate follower state")
+                    self.repeats_ignored += 1
+                    return
                 if self.policy is not None:
                     self.policy.reset()
             self.last_seq, self.last_z = seq, z
@@ -100,8 +103,10 @@ class LcfaServer:
 
     def status(self) -> dict:
         if self.policy is None:
-            return {"model": None, "reason": self.reason, "published": 0}
+            return {"model": None, "reason": self.reason, "published": 0,
+                    "repeated_ticks_ignored": self.repeats_ignored}
         return {**self.policy.stats(), "reason": "", "published": self.published,
+                "repeated_ticks_ignored": self.repeats_ignored,
                 "checkpoint": describe(self.policy.ckpt)}
 
 
