@@ -42,6 +42,13 @@ def test_table_from_stored_runs():
     assert "| none | csp-hyb | 0.200 (250.0 s; 100 %; contact 62 %) | not run |" in rows
     assert any(r.startswith("| demonstrator | csp-hyb (= none") and "0.200" in r for r in rows)
     assert "| none | proposed | not run | not run |" in rows
+    run.update(observation_time_s=150.0, planning_time_s=20.0, grinding_time_s=40.0, ft_max=3.4, overcut_mm=0.5,
+               curve=[[10.0, 22.0], [120.0, 0.2]],
+               segments=[{"reason": "duration_elapsed"}, {"reason": "duration_elapsed"}, {"reason": "force_limit"}])
+    per_run = robustness.run_table([run, {**run, "seed": 1}], 0, ["none"], ["csp-hyb"], ["WP-E1"]).splitlines()
+    assert len(per_run) == 3 and per_run[2] == (
+        "| csp-hyb | WP-E1 | none | converged | 0.200 | 250.0 | 150.0 / 20.0 / 40.0 | 100 % | 62 % | 3.40 | 0.50 "
+        "| 3 (2 duration_elapsed, 1 force_limit) | 22.000 -> 0.200 |")
     fixed = robustness.table([run], ["demonstrator"], ["proposed"], ["WP-E1"], fixed_policy=True)
     assert "| demonstrator | proposed (= none: the policy's demonstrator in every row) | not run |" in fixed
 

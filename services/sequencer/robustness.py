@@ -218,6 +218,34 @@ def table(runs: list[dict], conditions, methods, workpieces, fixed_policy: bool 
     return "\n".join(lines) + "\n"
 
 
+def run_table(runs: list[dict], seed: int, conditions, methods, workpieces) -> str:
+    """Each run of one episode seed, a row: how it ended, where the time
+    went, its segments' ends, the deepest cut below the target, and the
+    shape error each observation read (the first before any grinding)."""
+    lines = ["| method | part | condition | end | error reached (mm^2) | time (s) | obs / plan / grind (s) | "
+             "in-limit | contact | F_T max (N) | below target (mm) | segments (ends) | error after each observation |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    order = {c: i for i, c in enumerate(conditions)}
+    chosen = [r for r in runs if r.get("seed") == seed and r["condition"] in order and r["method"] in methods
+              and r["workpiece"] in workpieces]
+    chosen.sort(key=lambda r: (list(methods).index(r["method"]), list(workpieces).index(r["workpiece"]),
+                               order[r["condition"]]))
+    for r in chosen:
+        ends: dict[str, int] = {}
+        for seg in r.get("segments", []):
+            ends[seg["reason"]] = ends.get(seg["reason"], 0) + 1
+        seg_text = f"{len(r.get('segments', []))} (" + ", ".join(f"{n} {k}" for k, n in ends.items()) + ")"
+        curve = " -> ".join(f"{e:.3f}" for _t, e in r.get("curve", []))
+        end = r["end"] if len(r["end"]) <= 60 else r["end"][:60] + "..."
+        lines.append(
+            f"| {r['method']} | {r['workpiece']} | {r['condition']} | {end} | {r.get('final_error', math.nan):.3f} "
+            f"| {r['execution_time_s']:.1f} | {r.get('observation_time_s', math.nan):.1f} / "
+            f"{r.get('planning_time_s', math.nan):.1f} / {r.get('grinding_time_s', math.nan):.1f} "
+            f"| {100 * r['in_limit_segment_ratio']:.0f} % | {100 * r.get('contact_ratio', math.nan):.0f} % "
+            f"| {r.get('ft_max', math.nan):.2f} | {r.get('overcut_mm', 0.0):.2f} | {seg_text} | {curve} |")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="decompgrind experiment robustness", description=__doc__.split("\n\n")[0])
     parser.add_argument("--conditions", default=",".join(CONDITIONS), help="comma-separated subset of: "
@@ -264,7 +292,11 @@ def main(argv: list[str]) -> int:
         except AssetError as exc:
             print(f"decompgrind experiment robustness: {exc}", file=sys.stderr)
             return 2
-    text = table(study.runs(), list(CONDITIONS), list(METHODS), list(WP_E), fixed_policy=study.model is not None)
+    runs = study.runs()
+    text = table(runs, list(CONDITIONS), list(METHODS), list(WP_E), fixed_policy=study.model is not None)
+    first = min((r["seed"] for r in runs), default=0)
+    text += (f"\nPer run, episode seed {first}:\n\n"
+             + run_table(runs, first, list(CONDITIONS), list(METHODS), list(WP_E)))
     study.out.mkdir(parents=True, exist_ok=True)
     (study.out / "robustness.md").write_text(text)
     print(text)
