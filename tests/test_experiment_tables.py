@@ -219,6 +219,10 @@ def test_training_seeds_give_each_learned_method_one_policy_per_seed(tmp_path, m
     table = tables_for(STUDIES["rq2"], runs, tmp_path, None)
     assert "250.5 +- 50.0 [pol sd 50.0 over 2]" in (tmp_path / "table_simple_grinding.md").read_text()
     assert table["cells"]["proposed"]["WP-S2"]["n"] == 4
+    # policy 0 stopped by the force limit once: the pooled cell is '-', each policy's own time is shown
+    runs[0]["force_limit_stops"] = 1
+    tables_for(STUDIES["rq2"], runs, tmp_path, None)
+    assert "- [per policy: -, 200.5]" in (tmp_path / "table_simple_grinding.md").read_text()
 
 
 def test_the_summary_gives_the_wall_time_of_the_runs_behind_the_tables_by_engine(tmp_path):

@@ -510,9 +510,14 @@ POLICY_NOTE = ("A learned method's cell pools its policies (one per training see
 
 
 def policy_spread(cell: dict, figure: str, digits: int) -> str:
-    """' [pol sd X over N]' for a cell of several policies, else ''."""
+    """' [pol sd X over N]' for a cell of several policies, ' [per policy: -,
+    X, Y]' where the pooled figure is '-' but some policy's is not; else ''."""
     if "policies" not in cell:
         return ""
+    means = [v if v is not None else math.nan for v in cell[f"policy_{figure}_means"]]
+    if not math.isfinite(cell[f"{figure}_mean"]) and any(math.isfinite(v) for v in means):
+        # the pooled figure is '-' (one policy's runs did not all get one): each policy's own says which
+        return " [per policy: " + ", ".join("-" if not math.isfinite(v) else f"{v:.{digits}f}" for v in means) + "]"
     sd = cell[f"{figure}_policy_std"]
     return f" [pol sd {'-' if not math.isfinite(sd) else f'{sd:.{digits}f}'} over {len(cell['policies'])}]"
 
