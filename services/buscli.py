@@ -1,14 +1,13 @@
-"""`decompgrind zenoh ...`: the zenoh CLI (zenoh-cli) with three changes.
+"""`decompgrind zenoh ...`: the zenoh CLI (zenoh-cli) with two changes.
 
 zenoh-cli's own ``get`` and ``liveliness get`` print nothing and exit 0 when
 nobody answers, so a script (or a person) cannot tell a silent key from an
 empty answer. Here they say so on stderr and exit 1; an error reply exits 1
 too. Everything else, options included, is zenoh-cli's as installed: its
-``main()`` runs with these three subcommands replaced. The project's
+``main()`` runs with these two subcommands replaced. The project's
 ``msgpack`` decoder (shared/codec.py, an entry point of this package) is
 loaded by zenoh-cli itself; ``--line '{key} {value}'`` puts the key before
-each value. ``subscribe`` exits at once on Ctrl-C (zenoh-cli's could hang
-closing its session).
+each value.
 
     decompgrind zenoh --mode client --connect tcp/127.0.0.1:7447 get -s 'grind/cell0/nobody/status' --decoder msgpack
     -> zenoh get: grind/cell0/nobody/status: no reply (nobody answers this key), exit status 1
@@ -16,7 +15,6 @@ closing its session).
 from __future__ import annotations
 
 import sys
-import time
 
 
 def _counting_get(zenoh_cli):
@@ -57,39 +55,12 @@ def _counting_liveliness_get(zenoh_cli):
     return liveliness_get
 
 
-def _interruptible_subscribe(zenoh_cli):
-    """zenoh-cli's ``subscribe``, but Ctrl-C (SIGINT) ends it at once: what
-    was printed is flushed and the process exits 0 without closing the
-    session. Closing it from the interrupted main thread while the
-    subscriber's callback thread prints can hang (seen in this project's
-    README test: no exit 30 s after SIGINT); the router drops a peer whose
-    connection closes within milliseconds."""
-    import os
-
-    def subscribe(session, config, parser, args) -> None:
-        def listener(sample) -> None:
-            zenoh_cli._print_sample_to_stdout(sample, args.line, args.decoder)
-
-        subscribers = [session.declare_subscriber(key, listener) for key in args.key]
-        try:
-            while True:
-                time.sleep(0.1)
-        except KeyboardInterrupt:
-            pass
-        del subscribers
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(0)
-    return subscribe
-
-
 def main(argv: list[str]) -> int:
     import zenoh_cli
     # zenoh-cli's main() binds its subcommands by these module names when it
     # builds its parser, so replacing them here is all it takes
     zenoh_cli.get = _counting_get(zenoh_cli)
     zenoh_cli.liveliness_get = _counting_liveliness_get(zenoh_cli)
-    zenoh_cli.subscribe = _interruptible_subscribe(zenoh_cli)
     old_argv = sys.argv
     sys.argv = ["zenoh", *argv]
     try:
