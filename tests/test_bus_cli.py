@@ -28,11 +28,18 @@ def argv(command: str, endpoint: str) -> list[str]:
     return [str(BIN), *words[1:]]
 
 
+def sigint_as_from_a_terminal() -> None:
+    # a child of a shell's background job inherits SIGINT ignored (and Python
+    # then installs no KeyboardInterrupt handler); the Ctrl-C this test sends
+    # is a terminal's
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def test_readme_subscribe_prints_keys(router):
     import threading
     subscribe = next(c for c in readme_commands() if " subscribe " in c)
     proc = subprocess.Popen(argv(subscribe, router), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            cwd=REPO)
+                            cwd=REPO, preexec_fn=sigint_as_from_a_terminal)
     lines: list[str] = []
     reader = threading.Thread(target=lambda: lines.extend(iter(proc.stdout.readline, "")), daemon=True)
     reader.start()
@@ -49,7 +56,11 @@ def test_readme_subscribe_prints_keys(router):
                     keyed[key] = json.loads(value)
     finally:
         proc.send_signal(signal.SIGINT)
-        proc.wait(30)
+        try:
+            proc.wait(30)
+        except subprocess.TimeoutExpired:
+            proc.kill()         # no subscriber left behind to load the rest of the suite
+            raise AssertionError("the README's subscribe did not exit 30 s after Ctrl-C (SIGINT)") from None
     assert keyed["grind/cell0/ctl/event"]["kind"] == "test", (keyed, proc.stderr.read())
     assert keyed["grind/cell0/seq/status"]["phase"] == "idle"
 
