@@ -134,3 +134,31 @@ def test_a_grossly_wrong_view_of_a_cut_part_is_rejected(e3_cell):
 def test_a_bad_reference_setting_is_refused():
     with pytest.raises(ValueError, match="vision.registration.reference"):
         registration(reference="latest")
+
+
+def test_registration_repeats_to_the_bit_with_one_open3d_thread():
+    """open3d's ICP sums in parallel in an order that changes from call to
+    call; vision caps open3d at vision.threads (1 by default), so the same
+    views give the same correction to the bit, and a loop episode stays a
+    function of its seed (docs/engine.md, "Determinism")."""
+    import subprocess
+    import sys
+    code = (
+        "import sys, numpy as np\n"
+        "from decompgrind.services.simhw.settings import DEFAULTS as SIM\n"
+        "from decompgrind.services.vision import fusion, settings\n"
+        "from decompgrind.services.vision.service import set_threads\n"
+        "from decompgrind.services.vision.sources import RenderSource, capture_tour\n"
+        "from decompgrind.shared import workpiece\n"
+        "set_threads(int(sys.argv[1]))\n"
+        "wp = workpiece.load('WP-E2')\n"
+        "cfg = fusion.FusionConfig.from_settings(settings.DEFAULTS, wp.bounds())\n"
+        "reg = fusion.RegistrationConfig.from_settings(settings.DEFAULTS['registration'])\n"
+        "initial = fusion.Reference.of_workpiece(wp)\n"
+        "views = capture_tour(RenderSource(wp, [], seed=0, sensor_cfg=dict(SIM['sensor']), pose_errors=True))\n"
+        "ms = [fusion.fuse(views, cfg, initial, reg, fusion.SensorCorrection()).correction.matrix for _ in range(4)]\n"
+        "print(sum(not np.array_equal(m, ms[0]) for m in ms[1:]))\n")
+    # a process of its own: the cap is per process, and the other tests' open3d keeps its default
+    out = subprocess.run([sys.executable, "-c", code, "1"], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip() == "0", out.stdout     # 0 of 3 repeats differ

@@ -38,6 +38,16 @@ from .sources import FileSource, SimSource, Source, SourceError, capture_tour
 log = logging.getLogger("decompgrind.vision")
 
 
+def set_threads(n: int) -> None:
+    """open3d's thread cap for this process (vision.threads; 0 leaves its
+    default). One thread makes its ICP repeatable."""
+    if n < 0:
+        raise SettingsError(f"vision.threads: {n}: 0 (open3d's default) or more")
+    if n:
+        import open3d as o3d
+        o3d.utility.set_max_threads(n)
+
+
 def make_source(node: Node, cfg: dict) -> Source:
     if cfg["source"] == "sim":
         return SimSource(node, cfg)
@@ -54,6 +64,7 @@ def make_source(node: Node, cfg: dict) -> Source:
 class Vision:
     def __init__(self, node: Node):
         self.node, self.cfg = node, node.cfg
+        set_threads(int(self.cfg["threads"]))
         self.source = make_source(node, self.cfg)
         FusionConfig.from_settings(self.cfg, None)   # refuse bad filter settings at start
         self.cloud_pub = node.publisher("vision/cloud")

@@ -14,6 +14,12 @@ DEFAULTS = {
     "crop_margin_mm": 1.0,
     "crop_box_mm": [[-1.0, -60.0, -60.0], [120.0, 60.0, 60.0]],   # P frame, when no workpiece is known
     "voxel_mm": 0.5,            # voxel downsampling edge
+    # open3d's threads (0: its default, every core). Its ICP sums in parallel
+    # in an order that changes from call to call, so with more than one the
+    # registration differs in the last bits and, through the carried
+    # correction and the accept checks, a loop episode is no longer a
+    # function of its seed (docs/engine.md, "Determinism").
+    "threads": 1,
     "outliers": "statistical",  # statistical | radius | none
     "outlier_neighbors": 16,    # statistical: neighbours; radius: minimum points within outlier_radius_mm
     "outlier_std": 2.5,         # statistical: keep points within mean + this * std of the neighbour distance
