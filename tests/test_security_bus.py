@@ -108,7 +108,9 @@ def main(argv: list[str]) -> int:
             for item in args.query:
                 key, payload = item.split("=", 1)
                 replies = []
-                deadline = time.monotonic() + 6
+                # the route to a queryable can take seconds to form on a loaded host
+                # (a clean-clone CI run: none within 6 s); a denied query waits it out
+                deadline = time.monotonic() + 20
                 while not replies and time.monotonic() < deadline:
                     for r in session.get(key, payload=payload, timeout=1.5):
                         replies.append(r.ok.payload.to_bytes().decode() if r.ok is not None else "error")
