@@ -11,8 +11,8 @@ Started without a usable model (setting ``model = ""``, a missing file, a
 checkpoint that fails its checks) it stays up, answers ``lcfa/status`` with
 ``{"model": null, "reason": ...}`` and publishes nothing; the controller then
 refuses policy segments (``no_policy``). A duplicate follower state (simhw
-re-sends the tick it waits on every ``lockstep_republish_s`` of wall time,
-e.g. while a plan is computed) is not stepped twice: it is ignored and
+re-sends the tick it waits on after each sensor capture and every
+``lockstep_republish_s`` of wall time) is not stepped twice: it is ignored and
 counted (``repeated_ticks_ignored``, as the controller does); a seq that
 jumps or goes back, or the same seq with another state (the cell reset
 while its tick 0 waited), resets the recurrent state (see stream.py).

@@ -36,6 +36,7 @@ rebuilt from whatever is stored, naming the cells not run.
 from __future__ import annotations
 
 import argparse
+from collections import Counter
 import json
 import math
 import sys
@@ -231,9 +232,7 @@ def run_table(runs: list[dict], seed: int, conditions, methods, workpieces) -> s
     chosen.sort(key=lambda r: (list(methods).index(r["method"]), list(workpieces).index(r["workpiece"]),
                                order[r["condition"]]))
     for r in chosen:
-        ends: dict[str, int] = {}
-        for seg in r.get("segments", []):
-            ends[seg["reason"]] = ends.get(seg["reason"], 0) + 1
+        ends = Counter(seg["reason"] for seg in r.get("segments", []))
         seg_text = f"{len(r.get('segments', []))} (" + ", ".join(f"{n} {k}" for k, n in ends.items()) + ")"
         curve = " -> ".join(f"{e:.3f}" for _t, e in r.get("curve", []))
         end = r["end"] if len(r["end"]) <= 60 else r["end"][:60] + "..."
